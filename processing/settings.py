@@ -1,0 +1,16 @@
+from __future__ import annotations
+
+from pathlib import Path
+
+from pydantic import BaseModel, Field
+
+
+class ProcessingSettings(BaseModel):
+    """The post-run worker and its stages."""
+
+    work_dir: Path = Field(Path("/var/lib/vinemap/work"), description="Stage outputs, per acquisition.")
+    model: Path | None = Field(None, description="ONNX stock segmentation model; the shipped default if unset.")
+    dbscan_eps_m: float = Field(0.30, gt=0, description="DBSCAN radius for stock clustering (paper: 0.30 m).")
+    voxel_m: float = Field(0.02, gt=0, description="Voxel size before clustering.")
+    max_attempts: int = Field(3, ge=1, description="Attempts of a failing job before it is marked failed.")
+    poll_s: float = Field(2.0, gt=0, description="How often an idle worker looks for queued jobs.")

@@ -1,0 +1,3 @@
+from vinemap.cli import main
+
+main(prog_name="vinemap")

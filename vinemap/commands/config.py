@@ -1,0 +1,25 @@
+from __future__ import annotations
+
+import click
+
+from vinemap import config as cfg
+
+
+@click.group()
+def config() -> None:
+    """Show the effective configuration."""
+
+
+@config.command("show")
+@click.option("--json", "as_json", is_flag=True, help="JSON instead of commented TOML.")
+def show(as_json: bool) -> None:
+    """Print the effective config (file + VINEMAP_* environment + defaults), each setting documented."""
+    try:
+        effective = cfg.load()
+    except Exception as err:  # pydantic ValidationError or a TOML syntax error: say which file
+        raise click.ClickException(f"invalid configuration ({cfg.config_path()}): {err}") from err
+    if as_json:
+        click.echo(effective.model_dump_json(indent=2))
+    else:
+        click.echo(f"# effective vinemap configuration (file: {cfg.config_path()})")
+        click.echo(cfg.to_toml(effective))
