@@ -10,6 +10,9 @@ class ProcessingSettings(BaseModel):
 
     work_dir: Path = Field(Path("/var/lib/vinemap/work"), description="Stage outputs, per acquisition.")
     model: Path | None = Field(None, description="ONNX stock segmentation model; the shipped default if unset.")
+    camera: Path | None = Field(
+        None, description="Calibration JSON of the RGB camera (vinemap calibrate); intrinsics held fixed in SfM."
+    )
     dbscan_eps_m: float = Field(0.30, gt=0, description="DBSCAN radius for stock clustering (paper: 0.30 m).")
     voxel_m: float = Field(0.02, gt=0, description="Voxel size before clustering.")
     max_attempts: int = Field(3, ge=1, description="Attempts of a failing job before it is marked failed.")
