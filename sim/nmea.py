@@ -45,7 +45,7 @@ def epoch_sentences(
     """The GGA, RMC, GST and VTG lines of one epoch at ``t`` (aware UTC); GST only when sigmas are given."""
     if t.tzinfo is None:
         raise ValueError("epoch time must be timezone-aware (UTC)")
-    t = t.astimezone(dt.UTC)
+    t = round_time(t)
     has_fix = lat is not None and lon is not None and quality > 0
     q = quality if has_fix else 0
     hms = format_time(t)
@@ -87,14 +87,17 @@ def epoch_sentences(
     return lines
 
 
+def round_time(t: dt.datetime) -> dt.datetime:
+    """``t`` in UTC rounded to the centisecond that NMEA carries (the date follows the rounding)."""
+    t = t.astimezone(dt.UTC)
+    cs = round(t.microsecond / 10_000)
+    return t.replace(microsecond=0) + dt.timedelta(microseconds=cs * 10_000)
+
+
 def format_time(t: dt.datetime) -> str:
     """``hhmmss.ss`` (centiseconds: 20 Hz epochs stay distinct)."""
-    cs = round(t.microsecond / 10_000)
-    base = t.replace(microsecond=0)
-    if cs == 100:
-        base += dt.timedelta(seconds=1)
-        cs = 0
-    return f"{base:%H%M%S}.{cs:02d}"
+    t = round_time(t)
+    return f"{t:%H%M%S}.{t.microsecond // 10_000:02d}"
 
 
 def format_lat(lat: float) -> tuple[str, str]:
