@@ -1,0 +1,219 @@
+"""Publish a processed acquisition: logbook rows with persistent stock ids, then the files people open.
+
+Rows are written in one transaction (all or nothing, and again from scratch when a job is re-run):
+- a reference acquisition creates its row's stocks (one persistent id each, never reused) and becomes the
+  row's reference map;
+- a target's matched stocks take the id of their reference stock; an unmatched one takes the id of a stock
+  first seen by an earlier target within ``NEW_STOCK_RADIUS_M`` of it, else a new id; reference stocks it
+  did not see are recorded as missing for that date.
+Files (``publish/``): ``stocks.geojson`` (WGS84), ``stocks.csv`` and the report (``processing.report``).
+"""
+
+from __future__ import annotations
+
+import csv
+import datetime as dt
+import json
+import logging
+import sqlite3
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from logbook import Logbook
+from processing.context import MissingInput, StageContext
+from processing.geo import WGS84, read_geo, transform
+from processing.ingest import Plan
+
+logger = logging.getLogger(__name__)
+NEW_STOCK_RADIUS_M = 0.30
+
+
+def write_rows(book: Logbook, plan: Plan, ctx: StageContext) -> Path:
+    """Write the acquisition's stocks and observations to the logbook, then the files; return publish/."""
+    result = _load(ctx.stage_dir("register") / "result.json")
+    reflect_path = ctx.stage_dir("reflectance") / "stocks.json"
+    reflectance = _load(reflect_path) if reflect_path.is_file() else {}
+    crs = read_geo(ctx.acq_dir / "geo.txt").crs
+    book.submit(lambda conn: _write(conn, plan, result, reflectance, crs)).result()
+    reader = book.reader()
+    try:
+        return write_files(reader.conn, plan, ctx)
+    finally:
+        reader.conn.close()
+
+
+def _load(path: Path) -> Any:
+    if not path.is_file():
+        raise MissingInput(f"missing stage output {path}")
+    return json.loads(path.read_text())
+
+
+def _write(conn: sqlite3.Connection, plan: Plan, result: dict, reflectance: dict, crs: Any) -> None:
+    now = dt.datetime.now(dt.UTC).isoformat(timespec="seconds")
+    acq = plan.acquisition_id
+    conn.execute("DELETE FROM stock_observations WHERE acquisition_id=?", (acq,))
+    conn.execute(
+        "UPDATE acquisitions SET row=?, row_assigned_by=coalesce(row_assigned_by, ?), row_margin_m=?, "
+        "row_needs_confirmation=?, gnss_grade=? WHERE id=?",
+        (plan.row, "track" if plan.row_margin_m is not None else "driver", plan.row_margin_m,
+         int(plan.row_needs_confirmation), plan.gnss_grade, acq),
+    )
+    targets = result["target"]
+    if plan.role == "reference":
+        ids = _reference_stocks(conn, plan, targets, crs, now)
+        conn.execute(
+            "INSERT INTO rows (name, reference_acquisition_id, crs, created_at) VALUES (?, ?, ?, ?) "
+            "ON CONFLICT (name) DO UPDATE SET reference_acquisition_id=excluded.reference_acquisition_id, crs=excluded.crs",
+            (plan.row, acq, crs.to_string(), now),
+        )
+    else:
+        ids = _target_stocks(conn, plan, targets, crs, now)
+    for t in targets:
+        pos = _registered(t)
+        refl = reflectance.get(str(t["id"]), {})
+        conn.execute(
+            "INSERT INTO stock_observations (acquisition_id, stock_id, target_index, status, x, y, z, transform, "
+            "fitness, inlier_rmse, inliers, residual_m, ndvi, ndre, reflectance) VALUES (?,?,?,?,?,?,?,?,?,?,?,?,?,?,?)",
+            (acq, ids.get(t["id"]), t["id"], _status(t), *pos, json.dumps(t.get("transform")), t.get("fitness"),
+             t.get("inlier_rmse"), t.get("inliers"), t.get("residual_m"), refl.get("ndvi"), refl.get("ndre"),
+             json.dumps({k: v for k, v in refl.items() if k not in ("ndvi", "ndre")}) if refl else None),
+        )
+    if plan.role != "reference" and plan.reference_acquisition_id is not None:
+        seen = {ids.get(t["id"]) for t in targets}
+        for (stock_id,) in conn.execute(
+            "SELECT id FROM stocks WHERE row=? AND created_acquisition_id=?", (plan.row, plan.reference_acquisition_id)
+        ).fetchall():
+            if stock_id not in seen:
+                conn.execute(
+                    "INSERT INTO stock_observations (acquisition_id, stock_id, status) VALUES (?, ?, 'missing')",
+                    (acq, stock_id),
+                )
+
+
+def _status(t: dict) -> str:
+    status = t.get("status") or ("matched" if t.get("match") is not None else "new")
+    return "matched" if status == "reference" else status
+
+
+def _registered(t: dict) -> tuple[float, float, float]:
+    """The target stock's centroid mapped onto the reference (its own position when unmatched)."""
+    c = np.asarray(t["centroid"], dtype=float)
+    if t.get("transform"):
+        c = (np.asarray(t["transform"], dtype=float) @ np.append(c, 1.0))[:3]
+    return float(c[0]), float(c[1]), float(c[2])
+
+
+def _lonlat(xyz: tuple[float, float, float], crs: Any) -> tuple[float, float]:
+    lon, lat, _ = transform(np.asarray([xyz]), crs, WGS84)[0]
+    return float(lon), float(lat)
+
+
+def _reference_stocks(conn: sqlite3.Connection, plan: Plan, targets: list[dict], crs: Any, now: str) -> dict[int, int]:
+    """Persistent ids of the reference's stocks, created once (a re-run keeps them, moving their positions)."""
+    existing = {
+        r[0]: r[1]
+        for r in conn.execute("SELECT ordinal, id FROM stocks WHERE created_acquisition_id=?", (plan.acquisition_id,))
+    }
+    ids = {}
+    for t in targets:
+        x, y, z = _registered(t)
+        lon, lat = _lonlat((x, y, z), crs)
+        if t["id"] in existing:
+            conn.execute("UPDATE stocks SET x=?, y=?, z=?, lat=?, lon=? WHERE id=?", (x, y, z, lat, lon, existing[t["id"]]))
+            ids[t["id"]] = existing[t["id"]]
+            continue
+        cur = conn.execute(
+            "INSERT INTO stocks (row, ordinal, x, y, z, lat, lon, height_m, created_acquisition_id, created_at, status) "
+            "VALUES (?,?,?,?,?,?,?,?,?,?,'active')",
+            (plan.row, t["id"], x, y, z, lat, lon, t.get("height_m"), plan.acquisition_id, now),
+        )
+        ids[t["id"]] = int(cur.lastrowid or 0)
+    return ids
+
+
+def _target_stocks(conn: sqlite3.Connection, plan: Plan, targets: list[dict], crs: Any, now: str) -> dict[int, int]:
+    ids: dict[int, int] = {}
+    if plan.reference_acquisition_id is None:
+        return ids  # no map to take identities from yet
+    by_ordinal = {
+        r[0]: r[1]
+        for r in conn.execute(
+            "SELECT ordinal, id FROM stocks WHERE created_acquisition_id=?", (plan.reference_acquisition_id,)
+        )
+    }
+    conn.execute("DELETE FROM stocks WHERE created_acquisition_id=?", (plan.acquisition_id,))
+    later = conn.execute(
+        "SELECT id, x, y FROM stocks WHERE row=? AND created_acquisition_id<>?", (plan.row, plan.reference_acquisition_id)
+    ).fetchall()
+    for t in targets:
+        if t.get("match") is not None and t["match"] in by_ordinal:
+            ids[t["id"]] = by_ordinal[t["match"]]
+            continue
+        if _status(t) not in ("new", "unmatched"):
+            continue  # fragments and merged pairs get no identity of their own
+        x, y, z = _registered(t)
+        near = [r[0] for r in later if (r[1] - x) ** 2 + (r[2] - y) ** 2 < NEW_STOCK_RADIUS_M**2]
+        if near:
+            ids[t["id"]] = near[0]
+            continue
+        lon, lat = _lonlat((x, y, z), crs)
+        cur = conn.execute(
+            "INSERT INTO stocks (row, x, y, z, lat, lon, created_acquisition_id, created_at, status) "
+            "VALUES (?,?,?,?,?,?,?,?,'active')",
+            (plan.row, x, y, z, lat, lon, plan.acquisition_id, now),
+        )
+        ids[t["id"]] = int(cur.lastrowid or 0)
+    return ids
+
+
+# -- files ------------------------------------------------------------------------------------------------
+def observations(conn: sqlite3.Connection, acquisition_id: int) -> list[dict[str, Any]]:
+    rows = conn.execute(
+        "SELECT o.*, s.lat AS ref_lat, s.lon AS ref_lon, s.x AS ref_x, s.y AS ref_y FROM stock_observations o "
+        "LEFT JOIN stocks s ON s.id = o.stock_id WHERE o.acquisition_id=? ORDER BY o.stock_id",
+        (acquisition_id,),
+    )
+    return [dict(r) for r in rows]
+
+
+def write_files(conn: sqlite3.Connection, plan: Plan, ctx: StageContext) -> Path:
+    from processing import report
+
+    out = ctx.stage_dir("publish")
+    out.mkdir(parents=True, exist_ok=True)
+    acq = conn.execute("SELECT * FROM acquisitions WHERE id=?", (plan.acquisition_id,)).fetchone()
+    date = (acq["started_at"] or "")[:10]
+    obs = observations(conn, plan.acquisition_id)
+    crs = read_geo(ctx.acq_dir / "geo.txt").crs
+    features = []
+    for o in obs:
+        if o["x"] is None and o["ref_lon"] is None:
+            continue
+        lon, lat = (o["ref_lon"], o["ref_lat"]) if o["x"] is None else _lonlat((o["x"], o["y"], o["z"]), crs)
+        features.append({
+            "type": "Feature",
+            "geometry": {"type": "Point", "coordinates": [round(lon, 9), round(lat, 9)]},
+            "properties": {"id": o["stock_id"], "status": o["status"], "residual_m": o["residual_m"],
+                           "ndvi": o["ndvi"], "ndre": o["ndre"], "date": date, "row": plan.row,
+                           "inlier_rmse": o["inlier_rmse"], "inliers": o["inliers"]},
+        })
+    _atomic(out / "stocks.geojson", json.dumps({"type": "FeatureCollection", "features": features}))
+    with (out / "stocks.csv.part").open("w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["stock_id", "row", "date", "status", "lat", "lon", "x", "y", "z", "residual_m", "inlier_rmse",
+                    "inliers", "ndvi", "ndre"])
+        for f, o in zip(features, [o for o in obs if not (o["x"] is None and o["ref_lon"] is None)], strict=True):
+            lon, lat = f["geometry"]["coordinates"]
+            w.writerow([o["stock_id"], plan.row, date, o["status"], lat, lon, o["x"], o["y"], o["z"],
+                        o["residual_m"], o["inlier_rmse"], o["inliers"], o["ndvi"], o["ndre"]])
+    (out / "stocks.csv.part").replace(out / "stocks.csv")
+    report.write(out, plan, ctx, obs)
+    return out
+
+
+def _atomic(path: Path, text: str) -> None:
+    tmp = path.with_name(path.name + ".part")
+    tmp.write_text(text)
+    tmp.replace(path)

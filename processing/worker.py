@@ -1,0 +1,112 @@
+"""The post-run worker: every closed acquisition is processed without anyone asking.
+
+One loop per process: queue jobs for closed acquisitions, claim one, prepare its folder from the logbook
+(``ingest``), run the stages (``processing.pipeline``) with progress and timings in the logbook, then write
+the results back (``processing.publish``). A killed worker's job is requeued on restart and resumes at the
+first stage whose output is missing; a failing job is retried with back-off, then marked failed with its
+error.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import socket
+import threading
+import time
+import traceback
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from logbook import Logbook, jobs
+from processing import ingest, publish
+from processing.pipeline import StageRun, run_pipeline
+from processing.settings import ProcessingSettings
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass
+class WorkerConfig:
+    logbook: Path
+    data_dir: Path
+    settings: ProcessingSettings = field(default_factory=ProcessingSettings)  # type: ignore[arg-type]
+    name: str = field(default_factory=lambda: f"{socket.gethostname()}:{os.getpid()}")
+    backoff_s: float = 30.0
+
+
+class Worker:
+    def __init__(self, config: WorkerConfig, book: Logbook | None = None) -> None:
+        self.config = config
+        self.book = book or Logbook(config.logbook)
+        self._own_book = book is None
+        self.stopping = threading.Event()
+        self._last_progress = 0.0
+
+    # -- the loop -------------------------------------------------------------------------------------
+    def run_forever(self) -> None:
+        orphans = self.book.submit(lambda c: jobs.requeue_orphans(c, self.config.name)).result()
+        if orphans:
+            logger.warning("requeued %d job(s) left running by an interrupted worker", orphans)
+        while not self.stopping.is_set():
+            if not self.run_once():
+                self.stopping.wait(self.config.settings.poll_s)
+
+    def run_once(self) -> bool:
+        """Process one queued job, if any; True when a job was taken."""
+        self.book.submit(jobs.queue_closed).result()
+        job = self.book.submit(lambda c: jobs.claim(c, self.config.name)).result()
+        if job is None:
+            return False
+        self.process(job)
+        return True
+
+    def close(self) -> None:
+        self.stopping.set()
+        if self._own_book:
+            self.book.close()
+
+    # -- one job --------------------------------------------------------------------------------------
+    def process(self, job: jobs.Job) -> str:
+        """Run one claimed job to done, queued-for-retry or failed; return that state."""
+        current: list[str | None] = [None]
+        try:
+            reader = self.book.reader()
+            try:
+                plan = ingest.prepare(reader.conn, job.acquisition_id, self.config.data_dir, self.config.settings)
+            finally:
+                reader.conn.close()
+            ctx = plan.context(self.config.settings)
+            done = self.book.submit(lambda c: jobs.done_stages(c, job.id)).result()
+
+            def on_start(stage: str) -> None:
+                current[0] = stage
+                self.book.submit(lambda c: jobs.stage_started(c, job.id, stage)).result()
+
+            def on_done(run: StageRun) -> None:
+                self.book.submit(
+                    lambda c: jobs.stage_finished(c, job.id, run.stage, run.seconds, str(run.output))
+                ).result()
+
+            run_pipeline(
+                ctx, done=done, on_start=on_start, on_done=on_done,
+                on_progress=lambda stage, f, m: self._progress(job.id, stage, f, m),
+            )
+            current[0] = "publish-rows"
+            publish.write_rows(self.book, plan, ctx)
+            self.book.submit(lambda c: jobs.finish(c, job.id)).result()
+            logger.info("job %d (acquisition %d) done", job.id, job.acquisition_id)
+            return "done"
+        except Exception as err:
+            logger.error("job %d failed in %s: %s", job.id, current[0], err)
+            detail = f"{type(err).__name__}: {err}\n{traceback.format_exc(limit=6)}"
+            return self.book.submit(
+                lambda c: jobs.fail(c, job.id, current[0], detail, self.config.settings.max_attempts, self.config.backoff_s)
+            ).result()
+
+    def _progress(self, job_id: int, stage: str, fraction: float, message: str) -> None:
+        now = time.monotonic()
+        if now - self._last_progress < 0.5 and fraction < 1.0:
+            return  # at most two progress writes a second
+        self._last_progress = now
+        self.book.submit(lambda c: jobs.progress(c, job_id, stage, fraction, message))
