@@ -758,15 +758,16 @@ class GnssReceiver:
         url: str,
         *,
         baudrate: int = 115200,
-        on_fix: Callable[[Fix], None] | None = None,
-        on_gap: Callable[[Gap], None] | None = None,
-        on_state: Callable[[bool], None] | None = None,
+        on_fix: Callable[[Fix], object] | None = None,
+        on_gap: Callable[[Gap], object] | None = None,
+        on_state: Callable[[bool], object] | None = None,
         reconnect_min_s: float = 0.2,
         reconnect_max_s: float = 5.0,
         read_timeout_s: float = 0.05,
         epoch_idle_s: float = 0.15,
         silence_s: float = 5.0,
         engine: Engine = "fast",
+        accept_simulated: bool = False,
     ) -> None:
         if reconnect_min_s <= 0 or reconnect_max_s < reconnect_min_s:
             raise ValueError("need 0 < reconnect_min_s <= reconnect_max_s")
@@ -782,7 +783,7 @@ class GnssReceiver:
         self.silence_s = silence_s
         self.gaps: list[Gap] = []
         self.connected_mono: float | None = None  # when the port was last (re)opened
-        self._parser = NmeaParser(engine=engine)
+        self._parser = NmeaParser(engine=engine, accept_simulated=accept_simulated)
         self._extra: Counter[str] = Counter({"reconnects": 0, "gaps": 0, "silences": 0, "callback_errors": 0})
         self._lock = threading.Lock()
         self._stop = threading.Event()

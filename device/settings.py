@@ -16,6 +16,12 @@ class GnssSettings(BaseModel):
     )
     reconnect_min_s: float = Field(0.2, gt=0, description="First back-off after the port is lost.")
     reconnect_max_s: float = Field(5.0, gt=0, description="Longest back-off between reopen attempts.")
+    silence_s: float = Field(
+        5.0, ge=0, description="Seconds without a byte after which the port counts as lost and is reopened (0: never)."
+    )
+    accept_simulated: bool = Field(
+        False, description="Keep the positions of a receiver in demo mode (GGA quality 8); off: they are no fix."
+    )
 
 
 class CameraSettings(BaseModel):
