@@ -1,0 +1,167 @@
+"""``vinemap detect``: stock segmentation (run a model, evaluate it, train one, render training data)."""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any, TypeVar
+
+import click
+
+FC = TypeVar("FC", bound=Callable[..., Any])
+
+
+def _model_option(help_text: str) -> Callable[[FC], FC]:
+    return click.option(
+        "--model", "-m", type=click.Path(dir_okay=False, path_type=Path), default=None, help=help_text
+    )
+
+
+class _Bar:
+    """tqdm bar fed by a (fraction, message) progress callback."""
+
+    def __init__(self, total: int, desc: str, unit: str) -> None:
+        from tqdm import tqdm
+
+        self.bar = tqdm(total=total, desc=desc, unit=unit, dynamic_ncols=True)
+        self.total = total
+
+    def __call__(self, fraction: float, message: str) -> None:
+        n = round(fraction * self.total)
+        self.bar.update(max(0, n - self.bar.n))
+        self.bar.set_postfix_str(message[-40:], refresh=False)
+
+    def close(self) -> None:
+        self.bar.close()
+
+
+@click.group()
+def detect() -> None:
+    """Stock segmentation: run, evaluate, train."""
+
+
+@detect.command("run")
+@_model_option("ONNX model declaring the vinemap contract (default: the shipped stock_seg.onnx).")
+@click.argument("images", nargs=-1, required=True, type=click.Path(exists=True, path_type=Path))
+@click.option("--out", "-o", "out", required=True, type=click.Path(file_okay=False, path_type=Path),
+              help="Folder for the masks (<image name>.png, 255 = stock) and instances.json.")  # fmt: skip
+@click.option("--threads", type=int, default=None, help="onnxruntime intra-op threads (default: all cores).")
+@click.option("--redo", is_flag=True, help="Detect again even where a mask exists.")
+def run_cmd(model: Path | None, images: tuple[Path, ...], out: Path, threads: int | None, redo: bool) -> None:
+    """Write stock masks for IMAGES (files, or folders: their *_RGB.JPG, else every image)."""
+    from processing.detect import DetectError, detect_images, list_images
+
+    try:
+        paths = [p for arg in images for p in (list_images(arg) if arg.is_dir() else [arg])]
+        if not paths:
+            raise click.ClickException("no images found")
+        bar = _Bar(len(paths), "detect", "img")
+        try:
+            summary = detect_images(paths, model, out, bar, skip_existing=not redo, threads=threads)
+        finally:
+            bar.close()
+    except DetectError as err:
+        raise click.ClickException(str(err)) from err
+    rate = (summary.images - summary.skipped) / summary.seconds if summary.seconds > 0 else 0.0
+    click.echo(
+        f"{summary.images} images ({summary.skipped} already done), {summary.instances} stocks, "
+        f"{summary.seconds:.1f} s ({rate:.1f} images/s); masks in {summary.out_dir}, "
+        f"instances in {summary.instances_path}"
+    )
+
+
+@detect.command("eval")
+@_model_option("ONNX model to evaluate (default: the shipped stock_seg.onnx).")
+@click.argument("data", nargs=-1, required=True, type=click.Path(exists=True, path_type=Path))
+@click.option("--image-root", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="Folder of a COCO file's images (default: beside the JSON, or its images/).")  # fmt: skip
+@click.option("--min-truth-fraction", type=float, default=0.001, show_default=True,
+              help="A truth stock counts when it covers at least this share of the image; smaller ones are ignored.")  # fmt: skip
+@click.option("--iou", type=float, default=0.5, show_default=True, help="Mask IoU for a stock-level match.")
+@click.option("--threads", type=int, default=None, help="onnxruntime intra-op threads (default: all cores).")
+def eval_cmd(model: Path | None, data: tuple[Path, ...], image_root: Path | None, min_truth_fraction: float,
+             iou: float, threads: int | None) -> None:  # fmt: skip
+    """Mask IoU, stock-level precision/recall and AP50 on labelled DATA: synthetic pass folders (images/,
+    masks/, ids/), a folder of them, or COCO instance JSON. The last line is one JSON object."""
+    from processing.detect import DetectError, Detector
+    from processing.detect_eval import evaluate, load_samples
+
+    try:
+        samples = [s for d in data for s in load_samples(d, image_root)]
+        detector = Detector(model, threads=threads)
+        bar = _Bar(len(samples), "eval", "img")
+        try:
+            report = evaluate(detector, samples, min_truth_fraction=min_truth_fraction, iou=iou, progress=bar)
+        finally:
+            bar.close()
+    except (DetectError, ValueError) as err:
+        raise click.ClickException(str(err)) from err
+    click.echo(f"model {detector.path} ({detector.contract.name or 'unnamed'})")
+    click.echo(
+        f"{report.images} images, {report.truth_stocks} truth stocks counted ({report.ignored_truth} too small, "
+        f"ignored), {report.predictions} predicted instances: TP {report.tp}, FP {report.fp}, FN {report.fn}"
+    )
+    click.echo(
+        f"mask IoU {report.mask_iou:.4f} (mean per image {report.mean_image_iou:.4f}), precision "
+        f"{report.precision:.4f}, recall {report.recall:.4f}, AP50 {report.ap50:.4f}, {report.seconds:.1f} s"
+    )
+    out = {k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in report.as_dict().items()}
+    out["model"] = str(detector.path)
+    click.echo(json.dumps(out))
+
+
+@detect.command("train")
+@click.argument("data", nargs=-1, required=True, type=click.Path(exists=True, path_type=Path))
+@click.option("--out", "-o", "out", required=True, type=click.Path(dir_okay=False, path_type=Path),
+              help="ONNX file to write (with the vinemap contract in its metadata).")  # fmt: skip
+@click.option("--val", "val", multiple=True, type=click.Path(exists=True, path_type=Path),
+              help="Held-out labelled data, reported during training (repeatable).")  # fmt: skip
+@click.option("--size", default="320x240", show_default=True, help="Working resolution WxH of the network.")
+@click.option("--minutes", type=float, default=15.0, show_default=True, help="Training time budget.")
+@click.option("--epochs", type=int, default=None, help="Stop after this many epochs (default: by time only).")
+@click.option("--batch", type=int, default=8, show_default=True)
+@click.option("--lr", type=float, default=3e-3, show_default=True)
+@click.option("--width", "base", type=int, default=16, show_default=True, help="Channels of the first level.")
+@click.option("--threads", type=int, default=None, help="torch threads (default: all cores).")
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--image-root", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="Folder of a COCO file's images.")  # fmt: skip
+def train_cmd(data: tuple[Path, ...], out: Path, val: tuple[Path, ...], size: str, minutes: float,
+              epochs: int | None, batch: int, lr: float, base: int, threads: int | None, seed: int,
+              image_root: Path | None) -> None:  # fmt: skip
+    """Train a small U-Net on labelled DATA (synthetic pass folders or COCO JSON) and export it to
+    ONNX. Needs the [train] extra (pip install torch==2.13.0)."""
+    from processing.train_detect import TrainConfig, TrainError, train
+
+    try:
+        w, h = (int(v) for v in size.lower().split("x"))
+    except ValueError as err:
+        raise click.BadParameter("expected WxH, e.g. 320x240", param_hint="--size") from err
+    cfg = TrainConfig(width=w, height=h, minutes=minutes, epochs=epochs, batch=batch, lr=lr, base=base,
+                      threads=threads, seed=seed)  # fmt: skip
+    try:
+        result = train(list(data), out, cfg, val=list(val), image_root=image_root, log=click.echo)
+    except TrainError as err:
+        raise click.ClickException(str(err)) from err
+    click.echo(json.dumps(result))
+
+
+@detect.command("synth")
+@click.argument("out", type=click.Path(file_okay=False, path_type=Path))
+@click.option("--seeds", default="1-6", show_default=True, help="World seeds, e.g. '1-6' or '1,3,9'.")
+@click.option("--size", default="640x480", show_default=True, help="Render size WxH.")
+@click.option("--spacing", type=float, default=0.7, show_default=True, help="Metres between captures.")
+@click.option("--kind", default="reference", show_default=True, help="Pass kind (sim.acquire).")
+def synth_cmd(out: Path, seeds: str, size: str, spacing: float, kind: str) -> None:
+    """Render labelled synthetic-vineyard passes (one per seed) for training or evaluation."""
+    from vinemap.detect_data import parse_seeds, render_passes
+
+    try:
+        w, h = (int(v) for v in size.lower().split("x"))
+    except ValueError as err:
+        raise click.BadParameter("expected WxH, e.g. 640x480", param_hint="--size") from err
+    for path in render_passes(out, parse_seeds(seeds), width=w, height=h, spacing_m=spacing, kind=kind,
+                              log=click.echo):  # fmt: skip
+        click.echo(str(path))
