@@ -301,10 +301,11 @@ class NmeaParser:
         lines = buf.split(b"\n")
         rest = lines.pop()
         for line in lines:
-            self._frame_line(line)
-        if len(rest) > MAX_LINE:
-            self._frame_line(rest)
-            rest = b""
+            self._frame_long(line)
+        if len(rest) > MAX_LINE:  # no newline in sight: frame it in MAX_LINE pieces, as a long line is
+            cut = len(rest) - (len(rest) - 1) % MAX_LINE - 1
+            self._frame_long(rest[:cut])
+            rest = rest[cut:]
         self._buf = rest
         out, self._out = self._out, []
         return out
@@ -313,7 +314,7 @@ class NmeaParser:
         """Frame the unterminated rest and emit the open epoch (end of a file, loss of the port)."""
         if self._buf:
             rest, self._buf = self._buf, b""
-            self._frame_line(rest)
+            self._frame_long(rest)
         self._close_epoch()
         if self._pending is not None:
             self.counts["orphan"] += self._pending.sentences
@@ -328,6 +329,14 @@ class NmeaParser:
         return out
 
     # -- framing --------------------------------------------------------------------------------------
+    def _frame_long(self, line: bytes) -> None:
+        """Frame a line; one longer than MAX_LINE in MAX_LINE pieces (the same cut however it arrived)."""
+        if len(line) <= MAX_LINE:
+            self._frame_line(line)
+            return
+        for i in range(0, len(line), MAX_LINE):
+            self._frame_line(line[i : i + MAX_LINE])
+
     def _frame_line(self, line: bytes) -> None:
         line = line.strip()
         if not line:

@@ -220,11 +220,15 @@ class PtyReceiver:
         self._thread.start()
         return self
 
-    def close(self) -> None:
+    def stop(self) -> None:
+        """Stop writing epochs; the pty stays plugged (a receiver that fell silent)."""
         self._stop.set()
         if self._thread is not None:
             self._thread.join()
             self._thread = None
+
+    def close(self) -> None:
+        self.stop()
         self.unplug()
         if self._own_dir:
             with contextlib.suppress(OSError):
