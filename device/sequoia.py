@@ -1,0 +1,737 @@
+"""Parrot Sequoia over PTP: capture, download, sunshine sensor, status and the Parrot vendor operations.
+
+``Sequoia.open(url)`` picks the backend by URL, as pyserial does:
+
+- ``usb://19cf:5039`` or ``usb://19cf:5039/SERIAL``: a real camera through pyusb's default (libusb) backend;
+- ``sim://sequoia?latency=0&mbps=0&...``: the virtual Sequoia, a pyusb backend shipped in ``sim.sequoia``,
+  imported lazily by name so that the driver room imports nothing of ours.
+
+Driver options may be appended to either as query parameters: ``timeout`` (seconds per USB transfer) and
+``chunk`` (GetPartialObject bytes per transaction). The same code drives both devices.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib
+import logging
+import math
+import os
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from datetime import UTC, datetime, timedelta
+from pathlib import Path
+from typing import IO, Any, Protocol
+from urllib.parse import parse_qsl, urlencode, urlsplit
+
+from device import ptp
+from device.errors import (
+    CameraBusy,
+    DeviceDisconnected,
+    DeviceError,
+    DeviceNotFound,
+    DeviceStalled,
+    DeviceTimeout,
+    ProtocolError,
+    StoreFull,
+    Unsupported,
+)
+from device.usb import PtpUsb, raise_for_response
+
+logger = logging.getLogger(__name__)
+
+SEQUOIA_VENDOR = 0x19CF
+SEQUOIA_PRODUCT = 0x5039
+BANDS = ("RGB", "GRE", "RED", "REG", "NIR")
+# PhotoSensorEnableMask bit per sensor. Undocumented; this order is the likely one (SEQUOIA.md).
+SENSOR_BITS = {band: 1 << i for i, band in enumerate(BANDS)}
+ALL_SENSORS = 0x1F
+ALL_STORAGES = 0xFFFFFFFF
+DEFAULT_CHUNK = 1 << 20
+_DRIVER_KEYS = {"timeout", "chunk"}
+
+Progress = Callable[[int, int], None]
+
+
+@dataclass(frozen=True)
+class Capture:
+    """One InitiateCapture: its transaction, the file handles it produced (folders skipped)."""
+
+    transaction_id: int
+    handles: list[int]
+    started_mono: float
+    completed_mono: float
+    objects: list[ptp.ObjectInfo] = field(default_factory=list)  # same order as handles
+    complete_event: bool = True  # False when CaptureComplete never came and the handles were recovered
+
+
+@dataclass(frozen=True)
+class Download:
+    path: Path
+    size: int
+    sha256: str
+    resumed_from: int = 0
+
+
+class GeotagFix(Protocol):
+    """What ``set_geotag`` reads from a GNSS fix (``device.gnss.Fix`` has these attributes)."""
+
+    time: datetime | None
+    lat: float | None
+    lon: float | None
+    alt: float | None
+    sats: int | None
+    speed_mps: float | None
+    course_deg: float | None
+    sigma_lat_m: float | None
+    sigma_lon_m: float | None
+    sigma_alt_m: float | None
+
+
+# Geotag validity bits: undocumented by Parrot; we set one bit per group of fields we fill.
+GEOTAG_POSITION, GEOTAG_ALTITUDE, GEOTAG_ACCURACY, GEOTAG_SPEED = 1, 2, 4, 8
+
+
+def geotag_from_fix(fix: GeotagFix) -> ptp.Geotag:
+    """The SetGeotag dataset of a GNSS fix; a fix without time or position is a ``ValueError``."""
+    if fix.time is None or fix.lat is None or fix.lon is None:
+        raise ValueError("a geotag needs the fix's date-time, latitude and longitude")
+    mask = GEOTAG_POSITION
+    alt_mm = 0
+    if fix.alt is not None:
+        mask |= GEOTAG_ALTITUDE
+        alt_mm = round(fix.alt * 1000)
+    acc_xy = acc_z = 0
+    if fix.sigma_lat_m is not None and fix.sigma_lon_m is not None:
+        mask |= GEOTAG_ACCURACY
+        acc_xy = round(math.hypot(fix.sigma_lat_m, fix.sigma_lon_m) * 1000)
+        acc_z = round((fix.sigma_alt_m or 0.0) * 1000)
+    north = east = 0
+    if fix.speed_mps is not None and fix.course_deg is not None:
+        mask |= GEOTAG_SPEED
+        north = round(fix.speed_mps * math.cos(math.radians(fix.course_deg)) * 1000)
+        east = round(fix.speed_mps * math.sin(math.radians(fix.course_deg)) * 1000)
+    stamp = fix.time.astimezone(UTC)
+    micros = (stamp - datetime(1970, 1, 1, tzinfo=UTC)) // timedelta(microseconds=1)
+    return ptp.Geotag(
+        validity_mask=mask,
+        timestamp=micros,
+        latitude_e7=round(fix.lat * 1e7),
+        longitude_e7=round(fix.lon * 1e7),
+        altitude_mm=alt_mm,
+        satellites=fix.sats or 0,
+        accuracy_xy_mm=acc_xy,
+        accuracy_z_mm=acc_z,
+        north_speed_mm_s=north,
+        east_speed_mm_s=east,
+    )
+
+
+def _parse_url(url: str) -> tuple[str, dict[str, str], dict[str, str]]:
+    """(scheme, driver options, the rest of the query) of a camera URL."""
+    parts = urlsplit(url)
+    query = dict(parse_qsl(parts.query, keep_blank_values=True))
+    driver = {k: v for k, v in query.items() if k in _DRIVER_KEYS}
+    rest = {k: v for k, v in query.items() if k not in _DRIVER_KEYS}
+    return parts.scheme, driver, rest
+
+
+def _usb_ids(url: str) -> tuple[int, int, str | None]:
+    parts = urlsplit(url)
+    ident = parts.netloc or f"{SEQUOIA_VENDOR:04x}:{SEQUOIA_PRODUCT:04x}"
+    try:
+        vid_s, pid_s = ident.split(":")
+        vendor, product = int(vid_s, 16), int(pid_s, 16)
+    except ValueError as err:
+        raise ValueError(f"camera URL {url!r}: expected usb://VID:PID[/SERIAL] in hex") from err
+    serial = parts.path.strip("/") or None
+    return vendor, product, serial
+
+
+class Sequoia:
+    """A Parrot Sequoia over one ``PtpUsb`` transport; a session is opened on construction."""
+
+    def __init__(self, transport: PtpUsb, *, session_id: int = 1, chunk_size: int = DEFAULT_CHUNK) -> None:
+        if chunk_size < 512:
+            raise ValueError("chunk_size must be at least 512 bytes")
+        self._t = transport
+        self.chunk_size = chunk_size
+        self._closed = False
+        self._info: ptp.DeviceInfo | None = None
+        self._objects: dict[int, ptp.ObjectInfo] = {}
+        self._props: dict[int, ptp.DevicePropDesc] = {}
+        self._known_handles: set[int] | None = None
+        self._sensor_mask: int | None = None
+        self._keep_on: bool | None = None
+        self._store_full = False
+        try:
+            self._info = self._read_device_info()
+            transport.open_session(session_id)
+        except BaseException:
+            transport.close()
+            raise
+        logger.info(
+            "%s %s firmware %s serial %s",
+            self._info.manufacturer,
+            self._info.model,
+            self._info.device_version,
+            self._info.serial_number,
+        )
+
+    @classmethod
+    def open(cls, url: str, *, timeout_s: float | None = None, chunk_size: int | None = None) -> Sequoia:
+        """Open the camera named by ``url`` (see the module doc)."""
+        scheme, opts, rest = _parse_url(url)
+        timeout = float(opts.get("timeout", timeout_s or 5.0))
+        chunk = int(opts.get("chunk", chunk_size or DEFAULT_CHUNK))
+        read_size = chunk + 512
+        if scheme == "usb":
+            vendor, product, serial = _usb_ids(url)
+            transport = PtpUsb.open(vendor, product, serial, timeout_s=timeout, read_size=read_size)
+        elif scheme == "sim":
+            backend = cls._sim_backend(url, rest)
+            transport = PtpUsb.open(
+                SEQUOIA_VENDOR, SEQUOIA_PRODUCT, backend=backend, timeout_s=timeout, read_size=read_size
+            )
+        else:
+            raise ValueError(f"camera URL {url!r}: scheme must be usb:// or sim://")
+        return cls(transport, chunk_size=chunk)
+
+    @staticmethod
+    def _sim_backend(url: str, query: dict[str, str]) -> Any:
+        try:
+            module = importlib.import_module("sim.sequoia")
+        except ImportError as err:
+            raise DeviceNotFound(f"virtual Sequoia unavailable ({err}); {url!r} needs the sim package") from err
+        parts = urlsplit(url)
+        return module.backend_from_url(f"sim://{parts.netloc}{parts.path}?{urlencode(query)}")
+
+    def close(self) -> None:
+        """Close the session and release the camera. Safe to call twice."""
+        if self._closed:
+            return
+        self._closed = True
+        self._t.close()
+
+    def __enter__(self) -> Sequoia:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    @property
+    def transport(self) -> PtpUsb:
+        return self._t
+
+    @property
+    def connected(self) -> bool:
+        return self._t.connected
+
+    def reconnect(self, timeout_s: float = 10.0) -> None:
+        """After an unplug: wait for the camera, reopen the session and restore the sensor settings.
+
+        Object handles are only valid within a session by the PTP standard, so cached object infos are
+        dropped; find files again by name (``find_object``) if handles may have changed.
+        """
+        self._t.reopen(timeout_s)
+        self._after_reconnect()
+
+    def reset(self) -> None:
+        """PTP Device Reset (a wedged session), then the settings are restored."""
+        self._t.reset()
+        self._after_reconnect()
+
+    def _after_reconnect(self) -> None:
+        self._objects.clear()
+        self._known_handles = None
+        self._info = self._read_device_info()
+        if self._sensor_mask is not None:
+            self.set_sensors(self._sensor_mask)
+        if self._keep_on is not None:
+            self.keep_sensors_on(self._keep_on)
+
+    # -- identity and storage
+
+    def _read_device_info(self) -> ptp.DeviceInfo:
+        resp = self._t.transaction(ptp.OperationCode.GetDeviceInfo)
+        return ptp.DeviceInfo.decode(resp.data or b"")
+
+    def device_info(self) -> ptp.DeviceInfo:
+        if self._info is None:
+            self._info = self._read_device_info()
+        return self._info
+
+    def _require(self, op: int) -> None:
+        if not self.device_info().supports(op):
+            raise Unsupported(
+                f"{ptp.code_name(op)} is not in this camera's OperationsSupported "
+                f"(firmware {self.device_info().device_version})"
+            )
+
+    def storages(self) -> list[ptp.StorageInfo]:
+        ids = ptp.unpack_array(self._t.transaction(ptp.OperationCode.GetStorageIDs).data or b"", "I", "StorageIDs")
+        out = []
+        for sid in ids:
+            if sid & 0xFFFF == 0:
+                continue  # PTP: a storage id with a zero low half is an empty slot
+            resp = self._t.transaction(ptp.OperationCode.GetStorageInfo, (sid,))
+            out.append(ptp.StorageInfo.decode(resp.data or b"", storage_id=sid))
+        return out
+
+    def object_handles(self, storage_id: int = ALL_STORAGES, object_format: int = 0, parent: int = 0) -> list[int]:
+        resp = self._t.transaction(ptp.OperationCode.GetObjectHandles, (storage_id, object_format, parent))
+        return list(ptp.unpack_array(resp.data or b"", "I", "ObjectHandles"))
+
+    def object_info(self, handle: int) -> ptp.ObjectInfo:
+        info = self._objects.get(handle)
+        if info is None:
+            resp = self._retry_read(ptp.OperationCode.GetObjectInfo, (handle,))
+            info = ptp.ObjectInfo.decode(resp.data or b"", handle=handle)
+            self._objects[handle] = info
+        return info
+
+    def find_object(self, filename: str) -> ptp.ObjectInfo | None:
+        """The object of that file name, searching every storage (slow on a full card: one call per file)."""
+        for handle in self.object_handles():
+            info = self.object_info(handle)
+            if info.filename == filename:
+                return info
+        return None
+
+    def _retry_read(self, op: int, params: tuple[int, ...] = (), retries: int = 2) -> Any:
+        """A read-only transaction, retried after a stall or a garbled answer (it changes nothing)."""
+        for attempt in range(retries + 1):
+            try:
+                return self._t.transaction(op, params)
+            except (DeviceStalled, ProtocolError) as err:
+                if attempt == retries:
+                    raise
+                logger.warning("%s failed (%s); retrying", ptp.code_name(op), err)
+        raise AssertionError("unreachable")
+
+    # -- properties
+
+    def property_desc(self, code: int) -> ptp.DevicePropDesc:
+        desc = self._props.get(code)
+        if desc is None:
+            resp = self._retry_read(ptp.OperationCode.GetDevicePropDesc, (code,))
+            desc = ptp.DevicePropDesc.decode(resp.data or b"")
+            self._props[code] = desc
+        return desc
+
+    def get_property(self, code: int) -> Any:
+        datatype = self.property_desc(code).datatype
+        resp = self._retry_read(ptp.OperationCode.GetDevicePropValue, (code,))
+        return ptp.Reader(resp.data or b"", what=f"property {ptp.code_name(code)}").value(datatype)
+
+    def set_property(self, code: int, value: Any) -> None:
+        desc = self.property_desc(code)
+        if not desc.writable:
+            raise ValueError(f"property {ptp.code_name(code)} is read-only")
+        payload = ptp.pack_value(desc.datatype, value)
+        self._t.transaction(ptp.OperationCode.SetDevicePropValue, (code,), data=payload)
+
+    def set_sensors(self, mask: int) -> None:
+        """PhotoSensorEnableMask 0xD201: bit per sensor (``SENSOR_BITS``), 31 = all five."""
+        if not 1 <= mask <= ALL_SENSORS:
+            raise ValueError(f"sensor mask must be 1..31, got {mask}")
+        self.set_property(ptp.PropertyCode.PhotoSensorEnableMask, mask)
+        self._sensor_mask = mask
+
+    def keep_sensors_on(self, on: bool = True) -> None:
+        """PhotoSensorsKeepOn 0xD202: keep the sensors powered so InitiateCapture answers faster."""
+        self.set_property(ptp.PropertyCode.PhotoSensorsKeepOn, 1 if on else 0)
+        self._keep_on = on
+
+    def set_datetime(self, dt: datetime) -> None:
+        """DateTime 0x5011 from an aware datetime (we set the camera to UTC, from GNSS time)."""
+        self.set_property(ptp.PropertyCode.DateTime, ptp.format_datetime(dt))
+
+    def camera_datetime(self) -> datetime | None:
+        return ptp.parse_datetime(self.get_property(ptp.PropertyCode.DateTime))
+
+    def _expected_files(self) -> int | None:
+        if self._sensor_mask is None:
+            try:
+                self._sensor_mask = int(self.get_property(ptp.PropertyCode.PhotoSensorEnableMask))
+            except DeviceError as err:
+                logger.debug("cannot read the sensor mask: %s", err)
+                return None
+        return bin(self._sensor_mask).count("1")
+
+    # -- capture
+
+    def capture(self, timeout: float = 10.0, *, storage_id: int = 0, object_format: int = 0) -> Capture:
+        """InitiateCapture, then the ObjectAdded handles of this transaction until CaptureComplete.
+
+        Busy answers are retried until ``timeout``; StoreFull (answer or event) raises ``StoreFull``.
+        A lost event is recovered from the object list when the files are all there.
+        """
+        if timeout <= 0:
+            raise ValueError("timeout must be positive")
+        started = time.monotonic()
+        deadline = started + timeout
+        self._drain_stale_events()
+        if self._store_full:
+            raise StoreFull("the camera reported StoreFull earlier")
+        expected = self._expected_files()
+        if self._known_handles is None:
+            self._known_handles = set(self.object_handles())
+        tid = self._initiate(storage_id, object_format, deadline)
+        handles: list[int] = []
+        objects: list[ptp.ObjectInfo] = []
+        complete = False
+        while True:
+            now = time.monotonic()
+            wait = deadline - now
+            if expected is not None and len(handles) >= expected:
+                wait = min(wait, 1.0)  # all files are in: CaptureComplete should follow at once
+            ev = self._t.next_event(max(0.0, wait)) if wait > 0 else None
+            if ev is None:
+                break
+            if ev.transaction_id != tid:
+                logger.debug("event %s of transaction %d ignored during capture %d", ptp.code_name(ev.code), ev.transaction_id, tid)
+                self._note_unsolicited(ev)
+                continue
+            if ev.code == ptp.EventCode.ObjectAdded and ev.params:
+                info = self.object_info(ev.params[0])
+                self._known_handles.add(ev.params[0])
+                if info.is_folder:
+                    logger.debug("capture %d created folder %s", tid, info.filename)
+                    continue
+                handles.append(ev.params[0])
+                objects.append(info)
+            elif ev.code == ptp.EventCode.CaptureComplete:
+                complete = True
+                break
+            elif ev.code == ptp.EventCode.StoreFull:
+                self._store_full = True
+                raise StoreFull(f"capture {tid}: the camera's storage is full", code=ev.code)
+        if not complete or (expected is not None and len(handles) < expected):
+            handles, objects = self._recover_handles(tid, handles, objects, expected, complete)
+        return Capture(tid, handles, started, time.monotonic(), objects, complete)
+
+    def _initiate(self, storage_id: int, object_format: int, deadline: float) -> int:
+        delay = 0.02
+        while True:
+            resp = self._t.transaction(
+                ptp.OperationCode.InitiateCapture, (storage_id, object_format), check=False
+            )
+            if resp.code != ptp.ResponseCode.DeviceBusy:
+                break
+            if time.monotonic() + delay > deadline:
+                raise CameraBusy("InitiateCapture: the camera stayed busy until the timeout", code=resp.code)
+            logger.debug("InitiateCapture: busy, retrying in %.2f s", delay)
+            time.sleep(delay)  # nothing to await: the camera only says busy
+            delay = min(delay * 2, 0.5)
+        if resp.code == ptp.ResponseCode.StoreFull:
+            self._store_full = True
+            raise StoreFull("InitiateCapture: the camera's storage is full", code=resp.code)
+        raise_for_response(resp)
+        return resp.transaction_id
+
+    def _recover_handles(
+        self, tid: int, handles: list[int], objects: list[ptp.ObjectInfo], expected: int | None, complete: bool
+    ) -> tuple[list[int], list[ptp.ObjectInfo]]:
+        assert self._known_handles is not None
+        new = [h for h in self.object_handles() if h not in self._known_handles and h not in handles]
+        for h in new:
+            self._known_handles.add(h)
+            info = self.object_info(h)
+            if not info.is_folder:
+                handles.append(h)
+                objects.append(info)
+        if expected is not None and len(handles) == expected:
+            logger.warning(
+                "capture %d: %s; recovered %d files from the object list",
+                tid,
+                "an ObjectAdded event was lost" if complete else "CaptureComplete never came",
+                len(handles),
+            )
+            return handles, objects
+        if expected is None and complete:
+            return handles, objects
+        raise DeviceTimeout(
+            f"capture {tid}: {len(handles)} of {expected if expected is not None else '?'} files"
+            f"{'' if complete else ' and no CaptureComplete'} before the timeout"
+        )
+
+    def _drain_stale_events(self) -> None:
+        for ev in self._t.drain_events():
+            self._note_unsolicited(ev)
+
+    def _note_unsolicited(self, ev: ptp.Event) -> None:
+        if ev.code == ptp.EventCode.StoreFull:
+            self._store_full = True
+        elif ev.code == ptp.EventCode.ObjectAdded and ev.params and self._known_handles is not None:
+            self._known_handles.add(ev.params[0])
+        logger.debug("unsolicited event %s tid=%d %s", ptp.code_name(ev.code), ev.transaction_id, ev.params)
+
+    def next_event(self, timeout_s: float | None) -> ptp.Event | None:
+        return self._t.next_event(timeout_s)
+
+    # -- download
+
+    def download(
+        self,
+        handle: int,
+        dest: Path | str,
+        offset: int | None = None,
+        progress: Progress | None = None,
+        *,
+        expected_sha256: str | None = None,
+        retries: int = 3,
+        verify: bool = True,
+    ) -> Download:
+        """Copy one object to ``dest`` through ``dest.part`` in GetPartialObject chunks.
+
+        ``offset=None`` resumes from what ``dest.part`` already holds (after checking its tail against the
+        camera); an int restarts there (0: from scratch). The file is renamed to ``dest`` only once its
+        size matches ObjectInfo and the sha256 of the bytes on disk equals that of the bytes received
+        (and ``expected_sha256`` when given). A disconnect leaves ``dest.part`` for a later call.
+        ``progress(done_bytes, total_bytes)`` is called after each chunk.
+        """
+        dest = Path(dest)
+        part = dest.with_name(dest.name + ".part")
+        info = self.object_info(handle)
+        if info.is_folder:
+            raise ValueError(f"object {handle} is a folder ({info.filename})")
+        size = info.compressed_size
+        dest.parent.mkdir(parents=True, exist_ok=True)
+        have = part.stat().st_size if part.exists() else 0
+        start = have if offset is None else offset
+        if start < 0 or start > have:
+            raise ValueError(f"cannot resume at {start}: {part} holds {have} bytes")
+        if start > size:
+            logger.warning("%s holds %d bytes, more than the object's %d: starting over", part, have, size)
+            start = 0
+        partial = self._require_partial()
+        if not partial:
+            start = 0
+        with open(part, "r+b" if part.exists() else "w+b") as f:
+            f.truncate(start)
+            if start:
+                start = self._check_resume(handle, f, start)
+            digest = _hash_prefix(f, start)
+            f.seek(start)
+            if partial:
+                digest = self._fetch_chunks(handle, f, digest, start, size, progress, retries)
+            else:
+                self._fetch_whole(handle, f, digest, size, progress)
+            f.flush()
+            os.fsync(f.fileno())
+        return self._finish(part, dest, size, digest.hexdigest(), expected_sha256, verify, start)
+
+    def _require_partial(self) -> bool:
+        if self.device_info().supports(ptp.OperationCode.GetPartialObject):
+            return True
+        self._require(ptp.OperationCode.GetObject)
+        return False
+
+    def _check_resume(self, handle: int, f: IO[bytes], start: int) -> int:
+        """Compare the tail of the .part with the camera's bytes: a stale .part of another file restarts."""
+        window = min(start, 64 * 1024)
+        f.seek(start - window)
+        ours = f.read(window)
+        resp = self._retry_read(ptp.OperationCode.GetPartialObject, (handle, start - window, window))
+        if resp.data != ours:
+            logger.warning("%s does not match the camera's bytes before %d: starting over", f.name, start)
+            f.truncate(0)
+            return 0
+        return start
+
+    def _fetch_chunks(
+        self,
+        handle: int,
+        f: IO[bytes],
+        digest: Any,
+        pos: int,
+        size: int,
+        progress: Progress | None,
+        retries: int,
+    ) -> Any:
+        """Fetch [pos, size) chunk by chunk; returns the running sha256 (replaced when a chunk is retried)."""
+        while pos < size:
+            n = min(self.chunk_size, size - pos)
+            before = digest.copy()
+            for attempt in range(retries + 1):
+                try:
+                    self._fetch_chunk(handle, f, digest, pos, n)
+                    break
+                except (DeviceStalled, ProtocolError, DeviceTimeout) as err:
+                    f.seek(pos)
+                    f.truncate(pos)
+                    digest = before.copy()
+                    if attempt == retries:
+                        raise
+                    logger.warning("chunk at %d of object %d failed (%s); retrying", pos, handle, err)
+                except BaseException:
+                    f.seek(pos)
+                    f.truncate(pos)  # only whole, answered chunks stay in the .part
+                    raise
+            pos += n
+            if progress is not None:
+                progress(pos, size)
+        return digest
+
+    def _fetch_chunk(self, handle: int, f: IO[bytes], digest: Any, pos: int, n: int) -> None:
+        received = 0
+
+        def sink(view: memoryview) -> None:
+            nonlocal received
+            f.write(view)
+            digest.update(view)
+            received += len(view)
+
+        resp = self._t.transaction(ptp.OperationCode.GetPartialObject, (handle, pos, n), sink=sink)
+        sent = resp.params[0] if resp.params else received
+        if received != n or sent != received:
+            raise ProtocolError(
+                f"GetPartialObject({handle}, {pos}, {n}): {received} bytes arrived, the camera says {sent}"
+            )
+
+    def _fetch_whole(self, handle: int, f: IO[bytes], digest: Any, size: int, progress: Progress | None) -> None:
+        received = 0
+
+        def sink(view: memoryview) -> None:
+            nonlocal received
+            f.write(view)
+            digest.update(view)
+            received += len(view)
+            if progress is not None:
+                progress(received, size)
+
+        self._t.transaction(ptp.OperationCode.GetObject, (handle,), sink=sink, timeout_s=max(self._t.timeout_s, 30))
+        if received != size:
+            raise ProtocolError(f"GetObject({handle}): {received} bytes, ObjectInfo says {size}")
+
+    def _finish(
+        self,
+        part: Path,
+        dest: Path,
+        size: int,
+        sha: str,
+        expected: str | None,
+        verify: bool,
+        resumed_from: int,
+    ) -> Download:
+        on_disk = part.stat().st_size
+        if on_disk != size:
+            raise ProtocolError(f"{part}: {on_disk} bytes on disk, the camera says {size}")
+        if verify:
+            with open(part, "rb") as f:
+                disk_sha = _hash_prefix(f, size).hexdigest()
+            if disk_sha != sha:
+                part.unlink()
+                raise DeviceError(f"{part}: bytes on disk differ from the bytes received (removed)")
+        if expected is not None and expected.lower() != sha:
+            part.unlink()
+            raise ProtocolError(f"{dest.name}: sha256 {sha} differs from the expected {expected} (removed)")
+        os.replace(part, dest)
+        _fsync_dir(dest.parent)
+        return Download(dest, size, sha, resumed_from)
+
+    # -- Parrot vendor operations
+
+    def _vendor_array(self, op: int, fmt: str, params: tuple[int, ...] = ()) -> tuple[int, ...]:
+        self._require(op)
+        resp = self._retry_read(op, params)
+        return ptp.unpack_array(resp.data or b"", fmt, ptp.code_name(op))
+
+    def sunshine(self) -> list[int]:
+        """GetSunshineValues 0x9201: the raw u32 of each sunshine channel (8 on the Sequoia)."""
+        return list(self._vendor_array(ptp.OperationCode.GetSunshineValues, "I"))
+
+    def temperatures(self) -> list[float | None]:
+        """GetTemperatureValues 0x9202 in degrees C; None where the camera reports an invalid value."""
+        return ptp.temperatures_c(self._vendor_array(ptp.OperationCode.GetTemperatureValues, "i"))
+
+    def angles(self, imu: int = 0) -> tuple[float, float, float]:
+        """GetAngleValues 0x9203: (yaw, pitch, roll) in degrees (signed microdegrees on the wire)."""
+        v = self._vendor_array(ptp.OperationCode.GetAngleValues, "i", (imu,))
+        if len(v) < 3:
+            raise ProtocolError(f"GetAngleValues: 3 values expected, got {len(v)}")
+        return v[0] / 1e6, v[1] / 1e6, v[2] / 1e6
+
+    def gps(self) -> tuple[float, float, float]:
+        """GetGPSValues 0x9204: (lat, lon, altitude m), signed as the manual says."""
+        return ptp.decode_gps(self._vendor_array(ptp.OperationCode.GetGpsValues, "i"))
+
+    def gyroscope(self, imu: int = 0) -> tuple[float, float, float]:
+        """0x9205 in rad/s (urad/s on the wire)."""
+        return _xyz(self._vendor_array(ptp.OperationCode.GetGyroscopeValues, "i", (imu,)), 1e-6)
+
+    def accelerometer(self, imu: int = 0) -> tuple[float, float, float]:
+        """0x9206 in m/s^2 (um/s^2 on the wire)."""
+        return _xyz(self._vendor_array(ptp.OperationCode.GetAccelerometerValues, "i", (imu,)), 1e-6)
+
+    def magnetometer(self, imu: int = 0) -> tuple[float, float, float]:
+        """0x9207 in microtesla (nT on the wire)."""
+        return _xyz(self._vendor_array(ptp.OperationCode.GetMagnetometerValues, "i", (imu,)), 1e-3)
+
+    def imu(self, imu: int = 0) -> tuple[int, ...]:
+        """0x9208 raw: gyro xyz, accel xyz, magneto xyz, angles yaw/pitch/roll (wire units)."""
+        return self._vendor_array(ptp.OperationCode.GetImuValues, "i", (imu,))
+
+    def status(self) -> int:
+        """GetStatusMask 0x9209: u32 status bits (``ptp.ParrotStatus``)."""
+        self._require(ptp.OperationCode.GetStatusMask)
+        raw = self._retry_read(ptp.OperationCode.GetStatusMask).data or b""
+        r = ptp.Reader(raw, what="StatusMask")
+        if len(raw) == 8 and r.u32() == 1:  # tolerate a one-element array
+            return r.u32()
+        return r.u32()
+
+    def set_geotag(self, fix: GeotagFix) -> None:
+        """SetGeotag 0x9400 from a GNSS fix; ``Unsupported`` where the firmware lacks it (1.2.0 does)."""
+        self._require(ptp.OperationCode.SetGeotag)
+        payload = geotag_from_fix(fix).encode()
+        self._t.transaction(ptp.OperationCode.SetGeotag, data=payload)
+
+
+def _xyz(values: tuple[int, ...], scale: float) -> tuple[float, float, float]:
+    if len(values) < 3:
+        raise ProtocolError(f"3 values expected, got {len(values)}")
+    return values[0] * scale, values[1] * scale, values[2] * scale
+
+
+def _hash_prefix(f: IO[bytes], n: int) -> Any:
+    digest = hashlib.sha256()
+    f.seek(0)
+    left = n
+    buf = bytearray(1 << 20)
+    view = memoryview(buf)
+    while left > 0:
+        got = f.readinto(view[: min(len(buf), left)])  # type: ignore[attr-defined]
+        if not got:
+            raise ProtocolError(f"{getattr(f, 'name', 'file')}: shorter than {n} bytes")
+        digest.update(view[:got])
+        left -= got
+    return digest
+
+
+def _fsync_dir(path: Path) -> None:
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+__all__ = [
+    "ALL_SENSORS",
+    "BANDS",
+    "SENSOR_BITS",
+    "Capture",
+    "DeviceDisconnected",
+    "Download",
+    "GeotagFix",
+    "Sequoia",
+    "geotag_from_fix",
+]
