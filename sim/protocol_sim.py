@@ -95,10 +95,8 @@ class Serial(SerialBase):
             raise SerialException("port is already open")
         if self._port is None:
             raise SerialException("port must be configured before it can be used")
-        try:
-            self._receiver, self._realtime = receiver_from_url(str(self._port))
-        except ValueError as err:
-            raise SerialException(f"bad sim URL {self._port!r}: {err}") from err
+        # a bad URL stays a ValueError (as pyserial's own unknown protocol): no device will ever fix it
+        self._receiver, self._realtime = receiver_from_url(str(self._port))
         self._t0 = time.monotonic()
         self._next = 0
         self._buf.clear()
