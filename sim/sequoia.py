@@ -10,7 +10,7 @@ documented payloads, and device properties with descriptions. Its DeviceInfo is 
 
 Timings default to instant; ``capture_latency_s`` and ``usb_mb_per_s`` make them realistic. Faults for the
 hardware-in-the-loop tests: ``unplug``/``replug``, ``stall``, ``busy``, ``store_full``, ``corrupt_next``,
-``drop_next_event``. The driver reaches it by URL, ``sim://sequoia?...`` (see ``backend_from_url``).
+``drop_next_event``, ``hang_next``, ``inject``. The driver reaches it by URL, ``sim://sequoia?...`` (see ``backend_from_url``).
 """
 
 from __future__ import annotations
@@ -71,7 +71,11 @@ BANDS = ("RGB", "GRE", "RED", "REG", "NIR")
 INTERNAL_STORAGE = 0x00010001
 SD_STORAGE = 0x00020001
 # Operations whose command is followed by a host-to-device data phase.
-HOST_DATA_OPS = {ptp.OperationCode.SetDevicePropValue, ptp.OperationCode.SetGeotag, ptp.OperationCode.SendFirmwareUpdate}
+HOST_DATA_OPS = {
+    ptp.OperationCode.SetDevicePropValue,
+    ptp.OperationCode.SetGeotag,
+    ptp.OperationCode.SendFirmwareUpdate,
+}
 
 ImageSource = Callable[[int, datetime], dict[str, bytes]]
 R = ptp.ResponseCode
@@ -149,7 +153,9 @@ def default_image_source(seq_index: int, when: datetime) -> dict[str, bytes]:
 
     rng = np.random.default_rng(seq_index)
     yy, xx = np.mgrid[0:120, 0:160]
-    rgb = np.stack([(xx + 7 * seq_index) % 256, (yy * 2) % 256, rng.integers(0, 256, size=(120, 160))], axis=-1)
+    rgb = np.stack(
+        [(xx + 7 * seq_index) % 256, (yy * 2) % 256, rng.integers(0, 256, size=(120, 160))], axis=-1
+    )
     ok, jpeg = cv2.imencode(".jpg", rgb.astype(np.uint8), [cv2.IMWRITE_JPEG_QUALITY, 90])
     if not ok:
         raise RuntimeError("cv2 could not encode the RGB JPEG")
@@ -373,10 +379,14 @@ class VirtualSequoia:
         self._cond = threading.Condition(threading.RLock())
         self._clock = (start_time or datetime.now(UTC), time.monotonic())
         self.storages: dict[int, _Storage] = {
-            INTERNAL_STORAGE: _Storage(INTERNAL_STORAGE, ptp.StorageType.FixedRAM, "Internal memory", internal_capacity)
+            INTERNAL_STORAGE: _Storage(
+                INTERNAL_STORAGE, ptp.StorageType.FixedRAM, "Internal memory", internal_capacity
+            )
         }
         if sd_card:
-            self.storages[SD_STORAGE] = _Storage(SD_STORAGE, ptp.StorageType.RemovableRAM, "SD card", sd_capacity)
+            self.storages[SD_STORAGE] = _Storage(
+                SD_STORAGE, ptp.StorageType.RemovableRAM, "SD card", sd_capacity
+            )
         self.objects: dict[int, _Object] = {}
         self._next_handle = 1
         self._props = {
@@ -425,6 +435,7 @@ class VirtualSequoia:
         self._store_full_event = False
         self._corrupt: deque[str] = deque()
         self._drop: deque[int | None] = deque()
+        self._hang = 0
         self.backend = SequoiaBackend(self)
         if name is not None:
             _REGISTRY[name] = self
@@ -504,6 +515,17 @@ class VirtualSequoia:
             raise ValueError(f"unknown corruption {kind!r}")
         with self._cond:
             self._corrupt.append(kind)
+
+    def hang_next(self, n: int = 1) -> None:
+        """Swallow the next ``n`` commands without any answer (a firmware that hangs mid-command)."""
+        with self._cond:
+            self._hang += n
+
+    def inject(self, raw: bytes) -> None:
+        """Queue raw bytes on bulk-IN, as one transfer (garbage, or a stale container)."""
+        with self._cond:
+            self._in.append(_Message([memoryview(bytes(raw))], len(raw)))
+            self._cond.notify_all()
 
     def drop_next_event(self, code: int | None = None) -> None:
         """Lose the next event (of ``code`` if given) instead of sending it."""
@@ -646,7 +668,9 @@ class VirtualSequoia:
             while len(self._out) >= 4:
                 length = struct.unpack_from("<I", self._out)[0]
                 if length < ptp.HEADER_SIZE:
-                    logger.warning("virtual Sequoia: garbage from the host (%d bytes) dropped", len(self._out))
+                    logger.warning(
+                        "virtual Sequoia: garbage from the host (%d bytes) dropped", len(self._out)
+                    )
                     self._out.clear()
                     break
                 if len(self._out) < length:
@@ -737,7 +761,9 @@ class VirtualSequoia:
             self._respond(op, tid, params, c.payload)
             return
         if c.type != ptp.ContainerType.COMMAND:
-            logger.warning("virtual Sequoia: %s container where a command belongs", ptp.ContainerType(c.type).name)
+            logger.warning(
+                "virtual Sequoia: %s container where a command belongs", ptp.ContainerType(c.type).name
+            )
             return
         self.commands.append((c.code, c.transaction_id, c.params))
         if c.code == self._unplug_on:
@@ -748,6 +774,10 @@ class VirtualSequoia:
             self._unplug_after, self._unplug_after_armed = self._unplug_after_armed, None
         if c.code in self._stall_on:
             self._halted.add(self._stall_on.pop(c.code))
+        if self._hang:
+            self._hang -= 1
+            logger.info("virtual Sequoia hangs on %s", ptp.code_name(c.code))
+            return
         if c.code in HOST_DATA_OPS:
             self._awaiting_data = (c.code, c.transaction_id, c.params)
             return
@@ -755,7 +785,10 @@ class VirtualSequoia:
 
     def _respond(self, op: int, tid: int, params: tuple[int, ...], data: bytes | None) -> None:
         for i, (busy_op, n) in enumerate(self._busy):
-            if busy_op in (None, op) and op not in (ptp.OperationCode.GetDeviceInfo, ptp.OperationCode.OpenSession):
+            if busy_op in (None, op) and op not in (
+                ptp.OperationCode.GetDeviceInfo,
+                ptp.OperationCode.OpenSession,
+            ):
                 self._busy[i] = (busy_op, n - 1)
                 if n <= 1:
                     del self._busy[i]
@@ -927,7 +960,9 @@ class VirtualSequoia:
                 continue
             blob = produced.get(band)
             if blob is None:
-                logger.warning("virtual Sequoia: image source gave no %s image for capture %d", band, self.captures)
+                logger.warning(
+                    "virtual Sequoia: image source gave no %s image for capture %d", band, self.captures
+                )
                 continue
             files[band] = bytes(blob)
         if sum(len(b) for b in files.values()) > st.free:
@@ -952,14 +987,25 @@ class VirtualSequoia:
             number = cap.storage.counter
             cap.storage.counter += 1
             for band, blob in cap.files.items():
-                ext, fmt = ("JPG", ptp.ObjectFormat.EXIF_JPEG) if band == "RGB" else ("TIF", ptp.ObjectFormat.TIFF)
+                ext, fmt = (
+                    ("JPG", ptp.ObjectFormat.EXIF_JPEG) if band == "RGB" else ("TIF", ptp.ObjectFormat.TIFF)
+                )
                 name = f"IMG_{stamp}_{number:04d}_{band}.{ext}"
                 obj = self._add_object(cap.storage, folder, fmt, name, blob, date)
                 self._queue_event(ptp.EventCode.ObjectAdded, cap.tid, obj.handle)
             self._queue_event(ptp.EventCode.CaptureComplete, cap.tid)
 
     def _add_object(self, st: _Storage, parent: int, fmt: int, name: str, blob: bytes, date: str) -> _Object:
-        obj = _Object(self._next_handle, st.storage_id, parent, fmt, name, blob, date, fmt == ptp.ObjectFormat.Association)
+        obj = _Object(
+            self._next_handle,
+            st.storage_id,
+            parent,
+            fmt,
+            name,
+            blob,
+            date,
+            fmt == ptp.ObjectFormat.Association,
+        )
         self._next_handle += 1
         self.objects[obj.handle] = obj
         st.handles.append(obj.handle)
@@ -1070,13 +1116,25 @@ class VirtualSequoia:
         return R.OK, (), ptp.pack_array("i", ptp.encode_gps(*self.position))
 
     def _op_gyro(self, tid: int, p: list[int], data: bytes | None) -> Any:
-        return (R.OK, (), ptp.pack_array("i", self.gyro_urad_s)) if self._imu_ok(p) else (R.InvalidParameter, (), None)
+        return (
+            (R.OK, (), ptp.pack_array("i", self.gyro_urad_s))
+            if self._imu_ok(p)
+            else (R.InvalidParameter, (), None)
+        )
 
     def _op_accel(self, tid: int, p: list[int], data: bytes | None) -> Any:
-        return (R.OK, (), ptp.pack_array("i", self.accel_um_s2)) if self._imu_ok(p) else (R.InvalidParameter, (), None)
+        return (
+            (R.OK, (), ptp.pack_array("i", self.accel_um_s2))
+            if self._imu_ok(p)
+            else (R.InvalidParameter, (), None)
+        )
 
     def _op_magneto(self, tid: int, p: list[int], data: bytes | None) -> Any:
-        return (R.OK, (), ptp.pack_array("i", self.magneto_nt)) if self._imu_ok(p) else (R.InvalidParameter, (), None)
+        return (
+            (R.OK, (), ptp.pack_array("i", self.magneto_nt))
+            if self._imu_ok(p)
+            else (R.InvalidParameter, (), None)
+        )
 
     def _op_imu(self, tid: int, p: list[int], data: bytes | None) -> Any:
         if not self._imu_ok(p):
@@ -1236,7 +1294,14 @@ class SequoiaBackend(usb.backend.IBackend):
         return self.camera._intr_read(dev_handle, ep, buff, timeout)
 
     def ctrl_transfer(
-        self, dev_handle: Any, bmRequestType: int, bRequest: int, wValue: int, wIndex: int, data: Any, timeout: int
+        self,
+        dev_handle: Any,
+        bmRequestType: int,
+        bRequest: int,
+        wValue: int,
+        wIndex: int,
+        data: Any,
+        timeout: int,
     ) -> int:
         return self.camera._ctrl(dev_handle, bmRequestType, bRequest, wValue, wIndex, data)
 
