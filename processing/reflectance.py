@@ -1,0 +1,173 @@
+"""Reflectance stage: per-stock band reflectance, NDVI and NDRE for this acquisition.
+
+Each stock's 3D points are projected into every registered RGB view (georef poses); the projections that
+fall on that view's stock mask are the stock's pixels there. They are carried to each band image by the
+RGB-to-band homography (``camera.json`` ``"bands": {"NIR": {"homography": 3x3}, ...}`` from calibration,
+else the plain scaling between the image sizes, right where the bands share the RGB's view as the
+synthetic camera's do), and read as radiance (``processing.sequoia_meta``), divided by the sunshine
+irradiance of that band at that capture. A stock's value per band is the median over all its samples;
+NDVI = (NIR - RED) / (NIR + RED), NDRE = (NIR - REG) / (NIR + REG). Without a reflectance panel the values
+are proportional to reflectance per band, so the indices are comparable across dates, not absolute.
+Output: ``reflectance/stocks.json``: {stock id: {GRE, RED, REG, NIR, ndvi, ndre, samples, views}}.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from processing.context import MissingInput, StageContext
+from processing.dense import make_views, mask_path, resolve_masks
+from processing.detect import read_mask
+from processing.geo import LocalFrame
+from processing.georef import read_georef
+from processing.plyio import read_ply
+from processing.sequoia_meta import MetadataError, irradiance, radiance, read_band
+
+logger = logging.getLogger(__name__)
+BANDS = ("GRE", "RED", "REG", "NIR")
+MAX_POINTS_PER_STOCK = 1500
+
+
+def run(ctx: StageContext) -> Path:
+    out = ctx.stage_dir("reflectance") / "stocks.json"
+    if out.is_file():
+        return out
+    rec, cams = read_georef(ctx)
+    if not cams.get("origin"):
+        raise MissingInput("reflectance needs a georeferenced model")
+    frame = LocalFrame.from_json({"crs": cams["crs"], "origin": cams["origin"]})
+    cloud = read_ply(ctx.stage_dir("stocks") / "stocks.ply")
+    if cloud.stock_id is None:
+        raise MissingInput("stocks.ply has no stock_id property")
+    stocks = _sampled_stocks(frame.to_local(cloud.points), cloud.stock_id)
+    captures = {c["rgb"]: c for c in json.loads((ctx.acq_dir / "captures.json").read_text())}
+    homographies = _calibrated_homographies(ctx)
+    masks = resolve_masks(ctx)
+    images = ctx.images()
+    names = [n for n in sorted(captures) if (images / n).is_file()]
+    full = _rgb_size(images / names[0]) if names else (0, 0)
+    views = [_at_size(v, full) for v in make_views(rec, names, max(full))]
+    samples: dict[int, dict[str, list[np.ndarray]]] = {sid: {b: [] for b in BANDS} for sid in stocks}
+    seen: dict[int, int] = dict.fromkeys(stocks, 0)
+    skipped = 0
+    for k, view in enumerate(views):
+        ctx.report(k / max(len(views), 1), f"view {k + 1}/{len(views)}")
+        mask = read_mask(mask_path(masks, view.name)) > 0 if masks else None
+        hits = _stock_pixels(view, stocks, mask)
+        if not hits:
+            continue
+        bands = captures[view.name].get("bands", {})
+        for band in BANDS:
+            name = bands.get(band)
+            if not name or not (images / name).is_file():
+                continue
+            try:
+                pixels, meta = read_band(images / name)
+                values = radiance(pixels, meta) / irradiance(meta)
+            except MetadataError as err:
+                skipped += 1
+                logger.debug("%s: %s", name, err)
+                continue
+            H = homographies.get(band, _scaling(view.size, values.shape[::-1]))
+            for sid, uv in hits.items():
+                q = np.column_stack([uv, np.ones(len(uv))]) @ H.T
+                q = np.rint(q[:, :2] / q[:, 2:3]).astype(int)
+                ok = (q[:, 0] >= 0) & (q[:, 1] >= 0) & (q[:, 0] < values.shape[1]) & (q[:, 1] < values.shape[0])
+                samples[sid][band].append(values[q[ok, 1], q[ok, 0]])
+        for sid in hits:
+            seen[sid] += 1
+    if skipped:
+        logger.warning("reflectance: %d band image(s) without usable radiometric tags were left out", skipped)
+    result = {str(sid): _summary(samples[sid], seen[sid]) for sid in stocks}
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.with_suffix(".part").write_text(json.dumps(result, indent=1))
+    out.with_suffix(".part").replace(out)
+    ctx.report(1.0, f"{sum(1 for v in result.values() if v['ndvi'] is not None)} stocks with NDVI")
+    return out
+
+
+def _sampled_stocks(local: np.ndarray, ids: np.ndarray) -> dict[int, np.ndarray]:
+    rng = np.random.default_rng(0)
+    stocks = {}
+    for sid in np.unique(ids):
+        if sid < 0:
+            continue
+        pts = local[ids == sid]
+        if len(pts) > MAX_POINTS_PER_STOCK:
+            pts = pts[rng.choice(len(pts), MAX_POINTS_PER_STOCK, replace=False)]
+        stocks[int(sid)] = pts
+    return stocks
+
+
+def _stock_pixels(view: Any, stocks: dict[int, np.ndarray], mask: np.ndarray | None) -> dict[int, np.ndarray]:
+    """Per stock, its projected points that land inside the image on a stock pixel (RGB pixels)."""
+    w, h = view.size
+    hits = {}
+    for sid, pts in stocks.items():
+        uv, z = view.project(pts)
+        ok = (z > 0.05) & (uv[:, 0] >= 0) & (uv[:, 1] >= 0) & (uv[:, 0] < w - 0.5) & (uv[:, 1] < h - 0.5)
+        uv = uv[ok]
+        if mask is not None and len(uv):
+            px = np.rint(uv).astype(int)
+            px[:, 0] = np.clip(px[:, 0], 0, mask.shape[1] - 1)
+            px[:, 1] = np.clip(px[:, 1], 0, mask.shape[0] - 1)
+            uv = uv[mask[px[:, 1], px[:, 0]]]
+        if len(uv) >= 10:
+            hits[sid] = uv
+    return hits
+
+
+def _summary(per_band: dict[str, list[np.ndarray]], views: int) -> dict[str, Any]:
+    values: dict[str, Any] = {}
+    count = 0
+    for band in BANDS:
+        arr = np.concatenate(per_band[band]) if per_band[band] else np.empty(0)
+        arr = arr[np.isfinite(arr)]
+        values[band] = float(np.median(arr)) if len(arr) else None
+        count = max(count, len(arr))
+    values["ndvi"] = _index(values["NIR"], values["RED"])
+    values["ndre"] = _index(values["NIR"], values["REG"])
+    values["samples"] = count
+    values["views"] = views
+    return values
+
+
+def _index(a: float | None, b: float | None) -> float | None:
+    if a is None or b is None or a + b <= 0:
+        return None
+    return float((a - b) / (a + b))
+
+
+def _scaling(src: tuple[int, int], dst: tuple[int, int]) -> np.ndarray:
+    return np.diag([dst[0] / src[0], dst[1] / src[1], 1.0])
+
+
+def _calibrated_homographies(ctx: StageContext) -> dict[str, np.ndarray]:
+    path = ctx.camera_path or ctx.acq_dir / "camera.json"
+    if not Path(path).is_file():
+        return {}
+    doc = json.loads(Path(path).read_text())
+    return {b: np.asarray(v["homography"], float) for b, v in (doc.get("bands") or {}).items() if "homography" in v}
+
+
+def _at_size(view: Any, size: tuple[int, int]) -> Any:
+    """The view with intrinsics at the full RGB size (the SfM camera may be a scaled-down one)."""
+    import dataclasses
+
+    if tuple(view.size) == tuple(size):
+        return view
+    K = view.K.copy()
+    K[0] *= size[0] / view.size[0]
+    K[1] *= size[1] / view.size[1]
+    return dataclasses.replace(view, K=K, size=size)
+
+
+def _rgb_size(path: Path) -> tuple[int, int]:
+    from processing.detect import image_size
+
+    return image_size(path)
