@@ -1,0 +1,165 @@
+"""Stock-by-stock registration of a target pass onto the row's reference pass.
+
+Public API::
+
+    register(reference_points, reference_ids, target_points, target_ids, method="global") -> dict
+    register_stocks(reference: list[Stock], target: list[Stock], method="global") -> dict
+    DeformationField.from_result(result)(points) -> points on the reference
+
+The result is what ``result.json`` holds::
+
+    {"reference": [{"id", "centroid", "points"}],
+     "target": [{"id", "centroid", "points", "match", "status", "transform", "fitness", "inlier_rmse",
+                 "inliers"} (+ "merged_with": [ids] when status is "merged")],
+     "unmatched_reference": [ids], "seconds": s, "method": "global" | "paper"}
+
+``status`` is ``matched``, ``new`` (no reference stock: planted, or outside the reference pass),
+``merged`` (one target cluster holds two reference stocks: ``match`` and ``merged_with``) or ``fragment``
+(one of several target clusters of the same reference stock). ``transform`` is a row-major 4x4 matrix
+mapping the target stock's absolute coordinates onto the reference, null when unmatched. Stocks are listed
+in row order. Methods: ``global`` (ours: exact order-preserving assignment over the whole row, see
+``register_assign``) and ``paper`` (the baseline: groups of 3 against the previous, current and next
+reference groups, see ``register_paper``).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from typing import Any, Literal
+
+import numpy as np
+
+from processing.register_assign import FRAGMENT, MERGED, AssignParams, Element, assign
+from processing.register_field import DeformationField
+from processing.register_icp import IcpResult, refine
+from processing.register_stocks import (
+    RegistrationError,
+    Side,
+    Stock,
+    build_side,
+    row_frame,
+    stocks_from_points,
+)
+
+__all__ = [
+    "DeformationField",
+    "RegistrationError",
+    "Stock",
+    "register",
+    "register_stocks",
+    "stocks_from_points",
+]
+
+logger = logging.getLogger(__name__)
+
+Method = Literal["global", "paper"]
+
+
+def register(
+    reference_points: np.ndarray,
+    reference_ids: np.ndarray | None,
+    target_points: np.ndarray,
+    target_ids: np.ndarray | None,
+    method: Method = "global",
+    *,
+    eps_m: float = 0.30,
+    voxel_m: float = 0.02,
+    params: AssignParams | None = None,
+) -> dict[str, Any]:
+    """Register target points onto reference points; ids are per-point stock ids (None: DBSCAN clusters)."""
+    t0 = time.perf_counter()
+    ref = stocks_from_points(reference_points, reference_ids, eps_m=eps_m, voxel_m=voxel_m)
+    tgt = stocks_from_points(target_points, target_ids, eps_m=eps_m, voxel_m=voxel_m)
+    return register_stocks(ref, tgt, method, params=params, started=t0)
+
+
+def register_stocks(
+    reference: list[Stock],
+    target: list[Stock],
+    method: Method = "global",
+    *,
+    params: AssignParams | None = None,
+    started: float | None = None,
+) -> dict[str, Any]:
+    """Register target stocks onto reference stocks (see the module doc for the result)."""
+    from threadpoolctl import threadpool_limits
+
+    t0 = time.perf_counter() if started is None else started
+    if method not in ("global", "paper"):
+        raise ValueError(f"unknown method {method!r} (global or paper)")
+    for name, stocks in (("reference", reference), ("target", target)):
+        ids = [s.id for s in stocks]
+        if len(set(ids)) != len(ids):
+            raise RegistrationError(f"{name} stock ids are not unique")
+        if any(len(s.points) == 0 for s in stocks):
+            raise RegistrationError(f"{name} has a stock without points")
+    # small BLAS products: threads only fight each other (and other processes) here
+    with threadpool_limits(limits=1, user_api="blas"):
+        ref, tgt = _sides(reference, target)
+        if method == "global":
+            elements = assign(tgt, ref, params)
+            fits = [refine(tgt, ref, e) for e in elements]
+        else:
+            from processing.register_paper import paper_assign
+
+            elements, fits = paper_assign(tgt, ref)
+    result = _result(ref, tgt, elements, fits, method)
+    result["seconds"] = round(time.perf_counter() - t0, 4)
+    logger.info(
+        "registered %d target stocks onto %d (%s): %d matched, %d unmatched reference, %.2f s",
+        len(tgt.stocks), len(ref.stocks), method, sum(t["match"] is not None for t in result["target"]),
+        len(result["unmatched_reference"]), result["seconds"],
+    )  # fmt: skip
+    return result
+
+
+def _sides(reference: list[Stock], target: list[Stock]) -> tuple[Side, Side]:
+    """Both passes in row frames sharing one local origin (the reference's middle)."""
+    rc = np.array([s.centroid for s in reference]).reshape(-1, 3)
+    tc = np.array([s.centroid for s in target]).reshape(-1, 3)
+    origin = rc.mean(axis=0) if len(rc) else (tc.mean(axis=0) if len(tc) else np.zeros(3))
+    fr = row_frame(origin, rc if len(rc) >= 2 else tc)
+    ft = row_frame(origin, tc, like=fr.rotation[0, :2])
+    return build_side(reference, fr), build_side(target, ft)
+
+
+def _result(
+    ref: Side, tgt: Side, elements: list[Element], fits: list[IcpResult], method: str
+) -> dict[str, Any]:
+    to_abs = np.linalg.inv(ref.frame.matrix())
+    from_abs = tgt.frame.matrix()
+    entries: dict[int, dict[str, Any]] = {}
+    for e, fit in zip(elements, fits, strict=True):
+        transform = to_abs @ fit.transform @ from_abs
+        for k in e.targets:
+            entry = {
+                "match": ref.stocks[e.references[0]].id,
+                "status": "fragment" if e.kind == FRAGMENT else ("merged" if e.kind == MERGED else "matched"),
+                "transform": transform.tolist(),
+                "fitness": round(fit.fitness, 4),
+                "inlier_rmse": round(fit.inlier_rmse, 5),
+                "inliers": fit.inliers,
+            }
+            if e.kind == MERGED:
+                entry["merged_with"] = [ref.stocks[r].id for r in e.references[1:]]
+            entries[k] = entry
+    unmatched = {
+        "match": None,
+        "status": "new",
+        "transform": None,
+        "fitness": 0.0,
+        "inlier_rmse": None,
+        "inliers": 0,
+    }
+    used = {r for e in elements for r in e.references}
+    return {
+        "method": method,
+        "reference": [_stock_entry(s) for s in ref.stocks],
+        "target": [{**_stock_entry(s), **entries.get(k, unmatched)} for k, s in enumerate(tgt.stocks)],
+        "unmatched_reference": [s.id for k, s in enumerate(ref.stocks) if k not in used],
+    }
+
+
+def _stock_entry(s: Stock) -> dict[str, Any]:
+    return {"id": s.id, "centroid": [float(v) for v in s.centroid], "points": len(s.points)}

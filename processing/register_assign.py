@@ -1,0 +1,177 @@
+"""Global order-preserving assignment of target stocks to reference stocks, solved exactly by dynamic programming.
+
+Both passes are sequences along the row. An *element* of an assignment pairs one target stock with one
+reference stock (``single``), one target cluster with two neighbouring reference stocks (``merged``: DBSCAN
+joined them), or two neighbouring target clusters with one reference stock (``fragment``). An assignment
+is a chain of elements increasing on both sides; its score is
+
+    sum over elements of  weight * (similarity - threshold) - kind penalty
+  - sum over consecutive elements of  gap * (stocks skipped on both sides) + consistency * max(|d' - d| - tolerance, 0)
+
+where d is the element's displacement (reference foot - target foot, after the best shape shift): a smooth
+drift keeps d nearly equal between neighbours, a wrong shift by one stock does not. Stocks before the
+chain's first element and after its last are free (the passes start and end at different stocks); between
+elements at most ``max_gap`` stocks may be skipped on each side. The DP visits every chain of that model,
+so its optimum is exact. Candidates are bounded by the GNSS uncertainty (``max_along_m``, ``max_across_m``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from processing.register_stocks import CELL_M, Side, shape_images
+
+SINGLE, MERGED, FRAGMENT = 0, 1, 2
+# (target stocks, reference stocks) covered by each element kind
+SPAN = {SINGLE: (1, 1), MERGED: (1, 2), FRAGMENT: (2, 1)}
+
+
+@dataclass(frozen=True)
+class AssignParams:
+    max_along_m: float = 16.0  # GNSS uncertainty bound, along the row
+    max_across_m: float = 4.0  # and across it (and vertically)
+    threshold: float = 0.84  # shape similarity at which a match neither gains nor costs
+    weight: float = 10.0
+    gap: float = 0.3  # per stock skipped inside the chain
+    consistency: float = 5.0  # per metre of change in displacement between consecutive elements...
+    tolerance_m: float = 0.15  # ...beyond this much (foot estimates are good to a few cm)
+    kind_penalty: float = 1.0  # merged / fragment elements are rare: ask for more evidence
+    max_gap: int = 6
+    shift_cells: tuple[int, int] = (4, 2)  # shape shift searched, cells along x and z
+
+
+@dataclass(frozen=True)
+class Element:
+    kind: int
+    targets: tuple[int, ...]  # indices into the target side, in row order
+    references: tuple[int, ...]
+    displacement: np.ndarray  # (3,) row frame, reference - target
+    similarity: float
+
+
+def shape_scores(a: np.ndarray, b: np.ndarray, shift_cells: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """Best similarity over shape shifts for every pair of descriptors, and that shift in metres (x, z).
+
+    The x-z images count 0.6 and the y-z images 0.4 (the arms and bends along the row tell most).
+    """
+    axz, ayz = shape_images(a)
+    bxz, byz = shape_images(b)
+    best = np.full((len(a), len(b)), -np.inf)
+    shift = np.zeros((len(a), len(b), 2))
+    for sz in range(-shift_cells[1], shift_cells[1] + 1):
+        za, zb = _overlap(axz.shape[2], sz)
+        yz = ayz[:, :, za].reshape(len(a), -1) @ byz[:, :, zb].reshape(len(b), -1).T
+        for sx in range(-shift_cells[0], shift_cells[0] + 1):
+            xa, xb = _overlap(axz.shape[1], sx)
+            xz = axz[:, xa, za].reshape(len(a), -1) @ bxz[:, xb, zb].reshape(len(b), -1).T
+            s = 0.6 * xz + 0.4 * yz
+            better = s > best
+            best = np.where(better, s, best)
+            shift[better] = (sx * CELL_M, sz * CELL_M)
+    return best, shift
+
+
+def _overlap(n: int, s: int) -> tuple[slice, slice]:
+    """Slices comparing a[x + s] with b[x]."""
+    return slice(max(s, 0), n + min(s, 0)), slice(max(-s, 0), n - max(s, 0))
+
+
+def candidate_tables(
+    tgt: Side, ref: Side, p: AssignParams
+) -> dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """Per element kind, indexed by the element's last (target, reference) stock: score, displacement, similarity."""
+    nt, nr = len(tgt.stocks), len(ref.stocks)
+    sources = {
+        SINGLE: (tgt.desc, tgt.anchor, ref.desc, ref.anchor),
+        MERGED: (tgt.desc, tgt.anchor, ref.pair_desc, ref.pair_anchor),
+        FRAGMENT: (tgt.pair_desc, tgt.pair_anchor, ref.desc, ref.anchor),
+    }
+    tables = {}
+    for kind, (da, aa, db, ab) in sources.items():
+        score = np.full((nt, nr), -np.inf)
+        disp = np.zeros((nt, nr, 3))
+        sim = np.zeros((nt, nr))
+        if len(da) and len(db):
+            s, shift = shape_scores(da, db, p.shift_cells)
+            d = ab[None, :, :] - aa[:, None, :]
+            d[..., 0] -= shift[..., 0]
+            d[..., 2] -= shift[..., 1]
+            ok = (np.abs(d[..., 0]) <= p.max_along_m) & (np.abs(d[..., 1]) <= p.max_across_m)
+            ok &= np.abs(d[..., 2]) <= p.max_across_m
+            m = p.weight * (s - p.threshold) - (p.kind_penalty if kind != SINGLE else 0.0)
+            dt, dr = SPAN[kind][0] - 1, SPAN[kind][1] - 1  # a pair's table row k holds stocks k, k+1
+            score[dt:, dr:] = np.where(ok, m, -np.inf)
+            disp[dt:, dr:] = d
+            sim[dt:, dr:] = s
+        tables[kind] = (score, disp, sim)
+    return tables
+
+
+def assign(tgt: Side, ref: Side, p: AssignParams | None = None) -> list[Element]:
+    """The best chain of elements (see the module doc), in row order."""
+    p = p or AssignParams()
+    nt, nr = len(tgt.stocks), len(ref.stocks)
+    if nt == 0 or nr == 0:
+        return []
+    tables = candidate_tables(tgt, ref, p)
+    kinds = list(tables)
+    k = p.max_gap + 1
+    best = {t: np.full((nt, nr), -np.inf) for t in kinds}
+    back = {t: np.full((nt, nr, 3), -1, dtype=np.int64) for t in kinds}  # (kind, row, column) of predecessor
+    steps = np.arange(k)
+    cols = np.arange(nr)
+    for i in range(nt):
+        for t in kinds:
+            score, disp, _ = tables[t]
+            if not np.isfinite(score[i]).any():
+                continue
+            i1 = i - (SPAN[t][0] - 1)  # element's first target stock
+            j1 = cols - (SPAN[t][1] - 1)  # and first reference stock, per column
+            top = np.zeros(nr)  # starting a chain here costs nothing
+            arg = np.full((nr, 3), -1, dtype=np.int64)
+            rows = i1 - 1 - steps
+            rows = rows[rows >= 0]
+            if len(rows):
+                pc = j1[None, :] - 1 - steps[:, None]  # (k, nr) predecessor column per skip count b
+                valid = pc >= 0
+                pcc = np.maximum(pc, 0)
+                for tp in kinds:
+                    prev = best[tp][rows[:, None, None], pcc[None, :, :]]  # (a, b, nr)
+                    prev = np.where(valid[None], prev, -np.inf)
+                    dprev = tables[tp][1][rows[:, None, None], pcc[None, :, :]]  # (a, b, nr, 3)
+                    jump = np.maximum(
+                        np.linalg.norm(dprev - disp[i][None, None], axis=-1) - p.tolerance_m, 0.0
+                    )
+                    skipped = (i1 - 1 - rows)[:, None, None] + steps[None, :, None]
+                    val = prev - p.gap * skipped - p.consistency * jump
+                    flat = val.reshape(-1, nr)
+                    am = np.argmax(flat, axis=0)
+                    v = flat[am, cols]
+                    better = v > top
+                    top = np.where(better, v, top)
+                    a_idx, b_idx = np.divmod(am, k)
+                    arg[better] = np.column_stack([np.full(nr, tp), rows[a_idx], pcc[b_idx, cols]])[better]
+            best[t][i] = score[i] + top
+            back[t][i] = arg
+    # the chain's last element: the best score anywhere
+    ends = [(t, *(int(x) for x in np.unravel_index(np.argmax(best[t]), best[t].shape))) for t in kinds]
+    t, i, j = max(ends, key=lambda e: best[e[0]][e[1], e[2]])
+    if not best[t][i, j] > 0:
+        return []
+    chain = []
+    while t >= 0:
+        dt, dr = SPAN[t]
+        _, disp, sim = tables[t]
+        chain.append(
+            Element(
+                t,
+                tuple(range(i - dt + 1, i + 1)),
+                tuple(range(j - dr + 1, j + 1)),
+                disp[i, j],
+                float(sim[i, j]),
+            )
+        )
+        t, i, j = (int(x) for x in back[t][i, j])
+    return chain[::-1]

@@ -1,0 +1,234 @@
+"""Stock registration on small generated rows (sim/stockrows.py)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import pytest
+
+from processing.register import DeformationField, RegistrationError, Stock, register, register_stocks
+from sim.stockrows import Drift, make_pair
+
+TARGET_KEYS = {
+    "id",
+    "centroid",
+    "points",
+    "match",
+    "status",
+    "transform",
+    "fitness",
+    "inlier_rmse",
+    "inliers",
+}
+
+
+def rigid(yaw_deg: float, t: tuple[float, float, float], about: np.ndarray) -> np.ndarray:
+    a = np.radians(yaw_deg)
+    m = np.eye(4)
+    m[:3, :3] = [[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]]
+    m[:3, 3] = about + np.asarray(t) - m[:3, :3] @ about
+    return m
+
+
+def apply(m: np.ndarray, p: np.ndarray) -> np.ndarray:
+    return p @ np.asarray(m)[:3, :3].T + np.asarray(m)[:3, 3]
+
+
+def foot_residuals(result: dict, truth) -> list[float]:
+    out = []
+    for t in result["target"]:
+        refs = truth.reference_ids[t["id"]]
+        if t["transform"] is not None and refs:
+            out.append(
+                float(
+                    np.linalg.norm(
+                        apply(t["transform"], truth.target_base[t["id"]]) - truth.reference_base[refs[0]]
+                    )
+                )
+            )
+    return out
+
+
+@pytest.fixture(scope="module")
+def clean_row():
+    """Reference of 14 stocks, every one seen in both passes."""
+    return make_pair(
+        11,
+        14,
+        points_per_stock=500,
+        dead_frac=0,
+        new_frac=0,
+        merged_pair=False,
+        start_shift=(0, 0),
+        end_shift=(0, 0),
+    )
+
+
+def test_exact_recovery_of_a_known_rigid_transform(clean_row) -> None:
+    ref, _, _ = clean_row
+    m = rigid(2.0, (5.0, 3.0, 0.4), ref.points.mean(axis=0))  # 5.8 m along the row, 0.1 m across
+    relabel = {
+        int(i): 900 + k for k, i in enumerate(np.random.default_rng(0).permutation(np.unique(ref.stock_id)))
+    }
+    tgt_ids = np.array([relabel[int(i)] for i in ref.stock_id])
+    result = register(ref.points, ref.stock_id, apply(m, ref.points), tgt_ids)
+    inv = np.linalg.inv(m)
+    assert len(result["target"]) == 14 and result["unmatched_reference"] == []
+    for t in result["target"]:
+        assert set(t) == TARGET_KEYS
+        assert t["status"] == "matched" and relabel[t["match"]] == t["id"]
+        pts = ref.points[ref.stock_id == t["match"]]
+        err = np.abs(apply(t["transform"], apply(m, pts)) - pts).max()
+        assert err < 1e-4, err  # the same points: ICP lands on the exact transform
+        assert np.allclose(np.array(t["transform"])[:3, :3], inv[:3, :3], atol=1e-5)
+        assert t["fitness"] > 0.99 and t["inlier_rmse"] < 1e-4 and t["inliers"] > 100
+
+
+@pytest.fixture(scope="module")
+def drifted():
+    """40 stocks, 10 % dead and 10 % new, a merged pair, 8 m along and 1.5 m across, yaw, roll, wander."""
+    drift = Drift(along_m=8, across_m=1.5, up_m=0.4, yaw_deg=2, roll_deg=2, bend_m=0.2, bend_deg=0.5)
+    ref, tgt, truth = make_pair(5, 40, drift=drift, points_per_stock=600)
+    return ref, tgt, truth, register(ref.points, ref.stock_id, tgt.points, tgt.stock_id)
+
+
+def test_missing_and_new_stocks_stay_unmatched(drifted) -> None:
+    _, _, truth, result = drifted
+    by_id = {t["id"]: t for t in result["target"]}
+    assert truth.new and truth.missing
+    for tid in truth.new:
+        assert (
+            by_id[tid]["status"] == "new" and by_id[tid]["match"] is None and by_id[tid]["transform"] is None
+        )
+    assert sorted(result["unmatched_reference"]) == truth.missing
+    for tid, refs in truth.reference_ids.items():
+        if len(refs) == 1:
+            assert by_id[tid]["match"] == refs[0] and by_id[tid]["status"] == "matched", tid
+    res = foot_residuals(result, truth)
+    assert np.median(res) < 0.02 and max(res) < 0.05
+
+
+def test_merged_pair_is_reported_with_both_ids(drifted) -> None:
+    _, _, truth, result = drifted
+    (tid,) = truth.merged
+    t = next(t for t in result["target"] if t["id"] == tid)
+    assert t["status"] == "merged"
+    assert sorted([t["match"], *t["merged_with"]]) == sorted(truth.reference_ids[tid])
+    assert all(r not in result["unmatched_reference"] for r in truth.reference_ids[tid])
+
+
+def test_utm_coordinates_match_a_local_row() -> None:
+    """The same row near the UTM origin and at 0: same identities, same millimetres."""
+    drift = Drift(along_m=3, across_m=1, yaw_deg=1.5, roll_deg=1)
+    out = []
+    for origin in ((540_000.0, 5_180_000.0, 430.0), (0.0, 0.0, 0.0)):
+        ref, tgt, truth = make_pair(3, 16, drift=drift, points_per_stock=500, origin=origin)
+        result = register(ref.points, ref.stock_id, tgt.points, tgt.stock_id)
+        out.append((result, foot_residuals(result, truth)))
+    (utm, utm_res), (local, local_res) = out
+    assert [t["match"] for t in utm["target"]] == [t["match"] for t in local["target"]]
+    assert np.median(utm_res) < 0.01 and max(utm_res) < 0.03
+    assert abs(np.median(utm_res) - np.median(local_res)) < 0.003
+    assert abs(utm["target"][0]["centroid"][1] - 5_180_000) < 100  # centroids stay in the input CRS
+
+
+def test_empty_and_one_stock_inputs() -> None:
+    rng = np.random.default_rng(1)
+    ref, tgt, _ = make_pair(
+        2,
+        6,
+        points_per_stock=300,
+        dead_frac=0,
+        new_frac=0,
+        merged_pair=False,
+        start_shift=(0, 0),
+        end_shift=(0, 0),
+    )
+    empty = np.zeros((0, 3))
+    none = np.zeros(0, dtype=np.int64)
+    r = register(ref.points, ref.stock_id, empty, none)
+    assert r["target"] == [] and len(r["unmatched_reference"]) == len(r["reference"]) == 6
+    r = register(empty, none, tgt.points, tgt.stock_id)
+    assert r["reference"] == [] and all(t["status"] == "new" for t in r["target"]) and len(r["target"]) == 6
+    r = register(empty, none, empty, none)
+    assert r["reference"] == r["target"] == r["unmatched_reference"] == []
+    # one stock on each side: the same stock moved by 30 cm is found
+    one = ref.points[ref.stock_id == ref.stock_id[0]]
+    r = register(
+        one,
+        np.full(len(one), 7),
+        one + [0.3, 0.1, 0.0] + rng.normal(0, 0.001, one.shape),
+        np.full(len(one), 9),
+    )
+    (t,) = r["target"]
+    assert t["match"] == 7 and t["status"] == "matched"
+    assert np.allclose(apply(t["transform"], one[:1] + [0.3, 0.1, 0.0]), one[:1], atol=0.01)
+
+
+def test_bad_input_is_refused_clearly() -> None:
+    pts = np.zeros((5, 3))
+    with pytest.raises(ValueError, match="points must be"):
+        register(np.zeros((5, 2)), None, pts, None)
+    with pytest.raises(ValueError, match="ids must be"):
+        register(pts, np.zeros(4), pts, np.zeros(5))
+    bad = pts.copy()
+    bad[2, 1] = np.nan
+    with pytest.raises(RegistrationError, match="NaN"):
+        register(bad, np.zeros(5), pts, np.zeros(5))
+    with pytest.raises(ValueError, match="unknown method"):
+        register(pts, np.zeros(5), pts, np.zeros(5), method="magic")  # type: ignore[arg-type]
+    with pytest.raises(RegistrationError, match="not unique"):
+        register_stocks([Stock(1, pts), Stock(1, pts + 1)], [])
+
+
+def test_clusters_when_there_is_no_stock_id() -> None:
+    ref, tgt, truth = make_pair(
+        4, 10, points_per_stock=400, dead_frac=0, new_frac=0, merged_pair=False, spacing_m=1.6, drift=Drift(along_m=1.0),
+        start_shift=(0, 0), end_shift=(0, 0),
+    )  # fmt: skip
+    result = register(ref.points, None, tgt.points, None)
+    assert len(result["reference"]) == len(np.unique(ref.stock_id))
+    assert len(result["target"]) == len(np.unique(tgt.stock_id))
+    assert all(t["status"] == "matched" for t in result["target"])
+    # cluster ids follow the row: matched ids keep their order
+    matches = [t["match"] for t in result["target"]]
+    assert matches == sorted(matches)
+
+
+def test_deformation_field_equals_stock_transforms_at_stocks(drifted) -> None:
+    _, tgt, _, result = drifted
+    field = DeformationField.from_result(result)
+    got = [t for t in result["target"] if t["transform"] is not None]
+    for t in got:
+        c = np.array(t["centroid"])
+        assert np.allclose(field.transform_at(c), t["transform"], atol=1e-9)
+        assert np.allclose(field(c[None])[0], apply(t["transform"], c), atol=1e-9)
+    # between two stocks: between their images; a new stock (no transform of its own) lands near its neighbours'
+    a, b = np.array(got[3]["centroid"]), np.array(got[4]["centroid"])
+    mid = field((0.5 * (a + b))[None])[0]
+    ends = 0.5 * (apply(got[3]["transform"], 0.5 * (a + b)) + apply(got[4]["transform"], 0.5 * (a + b)))
+    assert np.allclose(mid, ends, atol=1e-9)
+    for t in result["target"]:
+        if t["status"] == "new":
+            moved = field(tgt.points[tgt.stock_id == t["id"]])
+            assert np.all(np.isfinite(moved)) and np.linalg.norm(moved.mean(axis=0) - t["centroid"]) < 12
+    with pytest.raises(ValueError):
+        DeformationField(np.zeros((0, 3)), np.zeros((0, 4, 4)))
+
+
+def test_paper_method_works_only_when_the_passes_line_up() -> None:
+    kw: dict[str, Any] = {"points_per_stock": 400, "dead_frac": 0, "new_frac": 0, "merged_pair": False}
+    ref, tgt, truth = make_pair(
+        6, 15, drift=Drift(along_m=0.5, across_m=0.5), start_shift=(0, 0), end_shift=(0, 0), **kw
+    )
+    result = register(ref.points, ref.stock_id, tgt.points, tgt.stock_id, method="paper")
+    assert result["method"] == "paper"
+    assert all(t["match"] == truth.reference_ids[t["id"]][0] for t in result["target"])
+    assert np.median(foot_residuals(result, truth)) < 0.02
+    # the passes start at different stocks and GNSS is 6 m off: groups no longer line up
+    ref, tgt, truth = make_pair(6, 15, drift=Drift(along_m=6), **kw)
+    result = register(ref.points, ref.stock_id, tgt.points, tgt.stock_id, method="paper")
+    wrong = sum(t["match"] != next(iter(truth.reference_ids[t["id"]]), None) for t in result["target"])
+    assert wrong > len(result["target"]) // 2
+    assert register(ref.points, ref.stock_id, tgt.points, tgt.stock_id)["target"][0]["match"] is not None
