@@ -77,16 +77,26 @@ class Download:
 class GeotagFix(Protocol):
     """What ``set_geotag`` reads from a GNSS fix (``device.gnss.Fix`` has these attributes)."""
 
-    time: datetime | None
-    lat: float | None
-    lon: float | None
-    alt: float | None
-    sats: int | None
-    speed_mps: float | None
-    course_deg: float | None
-    sigma_lat_m: float | None
-    sigma_lon_m: float | None
-    sigma_alt_m: float | None
+    @property
+    def time(self) -> datetime | None: ...
+    @property
+    def lat(self) -> float | None: ...
+    @property
+    def lon(self) -> float | None: ...
+    @property
+    def alt(self) -> float | None: ...
+    @property
+    def sats(self) -> int | None: ...
+    @property
+    def speed_mps(self) -> float | None: ...
+    @property
+    def course_deg(self) -> float | None: ...
+    @property
+    def sigma_lat_m(self) -> float | None: ...
+    @property
+    def sigma_lon_m(self) -> float | None: ...
+    @property
+    def sigma_alt_m(self) -> float | None: ...
 
 
 # Geotag validity bits: undocumented by Parrot; we set one bit per group of fields we fill.
@@ -203,7 +213,9 @@ class Sequoia:
         try:
             module = importlib.import_module("sim.sequoia")
         except ImportError as err:
-            raise DeviceNotFound(f"virtual Sequoia unavailable ({err}); {url!r} needs the sim package") from err
+            raise DeviceNotFound(
+                f"virtual Sequoia unavailable ({err}); {url!r} needs the sim package"
+            ) from err
         parts = urlsplit(url)
         return module.backend_from_url(f"sim://{parts.netloc}{parts.path}?{urlencode(query)}")
 
@@ -270,7 +282,9 @@ class Sequoia:
             )
 
     def storages(self) -> list[ptp.StorageInfo]:
-        ids = ptp.unpack_array(self._t.transaction(ptp.OperationCode.GetStorageIDs).data or b"", "I", "StorageIDs")
+        ids = ptp.unpack_array(
+            self._t.transaction(ptp.OperationCode.GetStorageIDs).data or b"", "I", "StorageIDs"
+        )
         out = []
         for sid in ids:
             if sid & 0xFFFF == 0:
@@ -279,7 +293,9 @@ class Sequoia:
             out.append(ptp.StorageInfo.decode(resp.data or b"", storage_id=sid))
         return out
 
-    def object_handles(self, storage_id: int = ALL_STORAGES, object_format: int = 0, parent: int = 0) -> list[int]:
+    def object_handles(
+        self, storage_id: int = ALL_STORAGES, object_format: int = 0, parent: int = 0
+    ) -> list[int]:
         resp = self._t.transaction(ptp.OperationCode.GetObjectHandles, (storage_id, object_format, parent))
         return list(ptp.unpack_array(resp.data or b"", "I", "ObjectHandles"))
 
@@ -391,7 +407,12 @@ class Sequoia:
             if ev is None:
                 break
             if ev.transaction_id != tid:
-                logger.debug("event %s of transaction %d ignored during capture %d", ptp.code_name(ev.code), ev.transaction_id, tid)
+                logger.debug(
+                    "event %s of transaction %d ignored during capture %d",
+                    ptp.code_name(ev.code),
+                    ev.transaction_id,
+                    tid,
+                )
                 self._note_unsolicited(ev)
                 continue
             if ev.code == ptp.EventCode.ObjectAdded and ev.params:
@@ -432,7 +453,12 @@ class Sequoia:
         return resp.transaction_id
 
     def _recover_handles(
-        self, tid: int, handles: list[int], objects: list[ptp.ObjectInfo], expected: int | None, complete: bool
+        self,
+        tid: int,
+        handles: list[int],
+        objects: list[ptp.ObjectInfo],
+        expected: int | None,
+        complete: bool,
     ) -> tuple[list[int], list[ptp.ObjectInfo]]:
         assert self._known_handles is not None
         new = [h for h in self.object_handles() if h not in self._known_handles and h not in handles]
@@ -591,7 +617,9 @@ class Sequoia:
                 f"GetPartialObject({handle}, {pos}, {n}): {received} bytes arrived, the camera says {sent}"
             )
 
-    def _fetch_whole(self, handle: int, f: IO[bytes], digest: Any, size: int, progress: Progress | None) -> None:
+    def _fetch_whole(
+        self, handle: int, f: IO[bytes], digest: Any, size: int, progress: Progress | None
+    ) -> None:
         received = 0
 
         def sink(view: memoryview) -> None:
@@ -602,7 +630,9 @@ class Sequoia:
             if progress is not None:
                 progress(received, size)
 
-        self._t.transaction(ptp.OperationCode.GetObject, (handle,), sink=sink, timeout_s=max(self._t.timeout_s, 30))
+        self._t.transaction(
+            ptp.OperationCode.GetObject, (handle,), sink=sink, timeout_s=max(self._t.timeout_s, 30)
+        )
         if received != size:
             raise ProtocolError(f"GetObject({handle}): {received} bytes, ObjectInfo says {size}")
 

@@ -33,7 +33,7 @@ from urllib.parse import parse_qsl, urlsplit
 import usb.backend
 from usb.core import USBError, USBTimeoutError
 
-from device import ptp
+import device.ptp as ptp
 
 logger = logging.getLogger(__name__)
 

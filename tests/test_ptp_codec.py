@@ -19,7 +19,7 @@ u32 = st.integers(0, 0xFFFFFFFF)
 u64 = st.integers(0, 2**64 - 1)
 i32 = st.integers(-(2**31), 2**31 - 1)
 # PTP strings: at most 254 UTF-16 units; no surrogates (not text), no NUL inside.
-text = st.text(st.characters(blacklist_categories=("Cs",), blacklist_characters="\x00"), max_size=60)
+text = st.text(st.characters(exclude_categories=["Cs"], exclude_characters="\x00"), max_size=60)
 codes = st.lists(u16, max_size=40).map(tuple)
 
 
@@ -367,7 +367,7 @@ DECODERS = [
     lambda b: ptp.unpack_array(b, "I"),
     lambda b: ptp.Reader(b).string(),
     lambda b: ptp.decode_gps(ptp.unpack_array(b, "i")),
-    lambda b: ptp.parse_datetime(b.decode("latin-1")),
+    lambda b: ptp.parse_datetime(bytes(b).decode("latin-1")),
 ]
 
 

@@ -41,7 +41,7 @@ def link(vs: VirtualSequoia) -> Iterator[PtpUsb]:
 
 def _capture(t: PtpUsb) -> list[int]:
     resp = t.transaction(OP.InitiateCapture, (0, 0))
-    handles = []
+    handles: list[int] = []
     while True:
         ev = t.next_event(2.0)
         assert ev is not None, "CaptureComplete never came"
