@@ -25,6 +25,8 @@ from pathlib import Path
 from typing import IO, Any, Protocol
 from urllib.parse import parse_qsl, urlencode, urlsplit
 
+import usb.core
+
 from device import ptp
 from device.errors import (
     CameraBusy,
@@ -162,9 +164,13 @@ def _usb_ids(url: str) -> tuple[int, int, str | None]:
 class Sequoia:
     """A Parrot Sequoia over one ``PtpUsb`` transport; a session is opened on construction."""
 
-    def __init__(self, transport: PtpUsb, *, session_id: int = 1, chunk_size: int = DEFAULT_CHUNK) -> None:
+    def __init__(
+        self, transport: PtpUsb | usb.core.Device, *, session_id: int = 1, chunk_size: int = DEFAULT_CHUNK
+    ) -> None:
         if chunk_size < 512:
             raise ValueError("chunk_size must be at least 512 bytes")
+        if isinstance(transport, usb.core.Device):  # a pyusb device found by the caller
+            transport = PtpUsb(transport, read_size=chunk_size + 512)
         self._t = transport
         self.chunk_size = chunk_size
         self._closed = False
@@ -197,6 +203,10 @@ class Sequoia:
         chunk = int(opts.get("chunk", chunk_size or DEFAULT_CHUNK))
         read_size = chunk + 512
         if scheme == "usb":
+            if rest:
+                raise ValueError(
+                    f"camera URL {url!r}: unknown parameters {sorted(rest)} (known: timeout, chunk)"
+                )
             vendor, product, serial = _usb_ids(url)
             transport = PtpUsb.open(vendor, product, serial, timeout_s=timeout, read_size=read_size)
         elif scheme == "sim":
@@ -324,6 +334,8 @@ class Sequoia:
                 if attempt == retries:
                     raise
                 logger.warning("%s failed (%s); retrying", ptp.code_name(op), err)
+                if attempt:
+                    self.reset()  # twice in a row: reset the device's PTP state before the last try
         raise AssertionError("unreachable")
 
     # -- properties
@@ -592,6 +604,8 @@ class Sequoia:
                     if attempt == retries:
                         raise
                     logger.warning("chunk at %d of object %d failed (%s); retrying", pos, handle, err)
+                    if attempt:
+                        self.reset()  # twice in a row: reset the device's PTP state before retrying
                 except BaseException:
                     f.seek(pos)
                     f.truncate(pos)  # only whole, answered chunks stay in the .part

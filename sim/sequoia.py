@@ -430,7 +430,7 @@ class VirtualSequoia:
         self._unplug_after: int | None = None
         self._unplug_on: int | None = None
         self._unplug_after_armed: int | None = None
-        self._stall_on: dict[int, int] = {}
+        self._stall_on: list[tuple[int, int]] = []  # (operation, endpoint), in order
         self._busy: list[tuple[int | None, int]] = []
         self._store_full_event = False
         self._corrupt: deque[str] = deque()
@@ -490,7 +490,7 @@ class VirtualSequoia:
             if on_operation is None:
                 self._halted.add(endpoint)
             else:
-                self._stall_on[int(on_operation)] = endpoint
+                self._stall_on.append((int(on_operation), endpoint))
             self._cond.notify_all()
 
     def busy(self, n: int = 1, operation: int | None = ptp.OperationCode.InitiateCapture) -> None:
@@ -772,8 +772,11 @@ class VirtualSequoia:
                 self._disconnect()
                 return
             self._unplug_after, self._unplug_after_armed = self._unplug_after_armed, None
-        if c.code in self._stall_on:
-            self._halted.add(self._stall_on.pop(c.code))
+        for i, (op, ep) in enumerate(self._stall_on):
+            if op == c.code:
+                del self._stall_on[i]
+                self._halted.add(ep)
+                break
         if self._hang:
             self._hang -= 1
             logger.info("virtual Sequoia hangs on %s", ptp.code_name(c.code))

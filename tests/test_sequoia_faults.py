@@ -13,6 +13,7 @@ from device.errors import (
     CameraBusy,
     DeviceDisconnected,
     DeviceError,
+    DeviceStalled,
     DeviceTimeout,
     ProtocolError,
     StoreFull,
@@ -90,6 +91,29 @@ def test_stall_mid_download_is_retried(tmp_path: Path) -> None:
         hil.stall_bulk_in(vs, operation=ptp.OperationCode.GetPartialObject)
         got = cam.download(shot.handles[0], tmp_path / shot.objects[0].filename)
         assert got.sha256 == _sha(vs.file_bytes(shot.objects[0].filename))
+
+
+def test_repeated_stalls_reset_the_device_then_succeed(tmp_path: Path) -> None:
+    with hil.virtual_camera(image_source=SOURCE, chunk_size=CHUNK) as (vs, cam):
+        shot = cam.capture(timeout=2)
+        for _ in range(2):
+            hil.stall_bulk_in(vs, operation=ptp.OperationCode.GetPartialObject)
+        got = cam.download(shot.handles[0], tmp_path / shot.objects[0].filename)
+        assert got.sha256 == _sha(vs.file_bytes(shot.objects[0].filename))
+        resets = [op for op, _tid, _p in vs.commands if op == ptp.OperationCode.OpenSession]
+        assert len(resets) == 2  # the first open, then the reopen after the device reset
+
+
+def test_stalls_beyond_the_retries_are_reported(tmp_path: Path) -> None:
+    with hil.virtual_camera(image_source=SOURCE, chunk_size=CHUNK) as (vs, cam):
+        shot = cam.capture(timeout=2)
+        for _ in range(3):
+            hil.stall_bulk_in(vs, operation=ptp.OperationCode.GetPartialObject)
+        dest = tmp_path / shot.objects[0].filename
+        with pytest.raises(DeviceStalled):
+            cam.download(shot.handles[0], dest, retries=2)
+        assert not dest.exists() and (tmp_path / (dest.name + ".part")).stat().st_size == 0
+        assert cam.download(shot.handles[0], dest).sha256 == _sha(vs.file_bytes(dest.name))
 
 
 @pytest.mark.parametrize("kind", ["header", "length", "tid", "truncate"])

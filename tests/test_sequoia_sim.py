@@ -296,3 +296,26 @@ def test_urls() -> None:
     with pytest.raises(ValueError, match="module:callable"):
         Sequoia.open("sim://sequoia?source=nocolon")
     assert callable(simseq._load_callable(src))
+
+
+def test_usb_urls() -> None:
+    from device.errors import DeviceNotFound
+    from device.sequoia import _usb_ids
+
+    assert _usb_ids("usb://19cf:5039/PI040416AA7A000123") == (0x19CF, 0x5039, "PI040416AA7A000123")
+    assert _usb_ids("usb://") == (0x19CF, 0x5039, None)
+    with pytest.raises(ValueError, match="VID:PID"):
+        Sequoia.open("usb://zz")
+    with pytest.raises(ValueError, match="unknown parameters"):
+        Sequoia.open("usb://19cf:5039?latency=1")
+    with pytest.raises(DeviceNotFound):  # no Sequoia on this machine (or no libusb): our error, not pyusb's
+        Sequoia.open("usb://19cf:5039/NO-SUCH-SERIAL")
+
+
+def test_a_found_pyusb_device_is_enough() -> None:
+    import usb.core
+
+    vs = VirtualSequoia()
+    dev = usb.core.find(idVendor=0x19CF, idProduct=0x5039, backend=vs.backend)
+    with Sequoia(dev) as cam:
+        assert cam.device_info().model == "Sequoia"
