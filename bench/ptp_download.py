@@ -1,8 +1,9 @@
 """Capture-to-files time and download throughput through the virtual Sequoia with instant timings.
 
 The virtual camera serves files of the real sizes (RGB JPEG ~6 MB, four 1280x960 16-bit TIFFs ~2.5 MB),
-so what is measured is our PTP code: containers, GetPartialObject chunks, file writes, sha256 and the
-on-disk verification. Prints one JSON line.
+so what is measured is our PTP code: containers, GetPartialObject chunks, file writes, sha256, fsync and
+the on-disk verification. Prints one JSON line; ``download_mb_per_cpu_s`` divides by this process's CPU
+time, which stays meaningful when other jobs share the cores.
 
     .venv/bin/python bench/ptp_download.py [--captures 8] [--chunk 1048576] [--no-verify]
 """
@@ -56,6 +57,7 @@ def main() -> None:
     transport = PtpUsb.open(0x19CF, 0x5039, backend=cam_v.backend, read_size=args.chunk + 512)
     per_capture: list[float] = []
     download_s = 0.0
+    download_cpu_s = 0.0
     total_bytes = 0
     with Sequoia(transport, chunk_size=args.chunk) as cam, tempfile.TemporaryDirectory() as tmp:
         cam.set_sensors(31)
@@ -64,21 +66,26 @@ def main() -> None:
             t0 = time.perf_counter()
             cap = cam.capture(timeout=10)
             t1 = time.perf_counter()
+            c1 = time.process_time()
             size = 0
             for handle, info in zip(cap.handles, cap.objects, strict=True):
                 size += cam.download(handle, out / info.filename, verify=not args.no_verify).size
             t2 = time.perf_counter()
+            c2 = time.process_time()
             if len(cap.handles) != 5:
                 raise SystemExit(f"capture {i} gave {len(cap.handles)} files")
             if i:
                 per_capture.append(t2 - t0)
                 download_s += t2 - t1
+                download_cpu_s += c2 - c1
                 total_bytes += size
     print(
         json.dumps(
             {
                 "capture_to_files_s": round(statistics.median(per_capture), 4),
                 "download_mb_per_s": round(total_bytes / download_s / 1e6, 1),
+                # per second of this process's CPU: what the figure would be on an otherwise idle machine
+                "download_mb_per_cpu_s": round(total_bytes / download_cpu_s / 1e6, 1),
                 "bytes_per_capture": total_bytes // args.captures,
                 "captures": args.captures,
                 "chunk_bytes": args.chunk,

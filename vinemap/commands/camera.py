@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import sys
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -111,7 +112,7 @@ def _download_all(cam: Sequoia, handles: list[int], dest: Path) -> list[Path]:
             got = cam.download(handle, dest / inf.filename, progress=progress)
             bar.update(base + got.size - bar.n)
             out.append(got.path)
-            click.echo(f"{got.path}  {got.size} bytes  sha256 {got.sha256}")
+            bar.write(f"{got.path}  {got.size} bytes  sha256 {got.sha256}", file=sys.stdout)
     return out
 
 
