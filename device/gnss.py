@@ -867,8 +867,8 @@ class GnssReceiver:
                 attempts += 1
                 try:
                     self._open()
-                except (serial.SerialException, OSError, ValueError) as err:
-                    self._last_error = str(err)
+                except Exception as err:  # noqa: BLE001 - a device that fails to open is retried, whatever it raised
+                    self._last_error = f"{type(err).__name__}: {err}"
                     logger.debug("reopen %s failed (%s); next try in %.2f s", self.url, err, delay)
                     self._stop.wait(delay)
                     delay = min(delay * 2.0, self.reconnect_max_s)
@@ -881,9 +881,8 @@ class GnssReceiver:
                 attempts = 0
             try:
                 data = self._port.read(self._port.in_waiting or 1)
-            except (serial.SerialException, OSError, TypeError, AttributeError) as err:
-                # TypeError/AttributeError: pyserial's posix read on a port closed under it
-                lost = self._lose(f"read failed: {err}")
+            except Exception as err:  # noqa: BLE001 - whatever the port raises, it is lost; the reader lives on
+                lost = self._lose(f"read failed: {type(err).__name__}: {err}")
                 continue
             now = time.monotonic()
             if data:

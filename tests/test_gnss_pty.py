@@ -150,3 +150,63 @@ def test_bad_url_is_a_clear_error() -> None:
         GnssReceiver("nosuch://x").start()
     with pytest.raises(GnssError, match="option"):
         GnssReceiver("sim://gnss?colour=red").start()
+
+
+def test_socket_url_reconnects_when_the_server_comes_back() -> None:
+    """socket:// (an NMEA-over-TCP bridge): the peer closing is a lost port, its return a reconnect."""
+    import socket
+
+    server = socket.create_server(("127.0.0.1", 0))
+    port = server.getsockname()[1]
+    rx_sim = VirtualReceiver(rate_hz=20)
+    got: list[Fix] = []
+    stop = threading.Event()
+    sent: list[str] = []
+
+    def serve() -> None:
+        k = 0
+        for target in (5, 10):  # two connections: the second after the driver reconnects
+            conn, _ = server.accept()
+            with conn:
+                while len(got) < target and not stop.is_set():  # stream, as a bridge does, at 20 Hz
+                    epoch = rx_sim.epoch(k)
+                    conn.sendall(epoch.data)
+                    sent.append(epoch.time.isoformat(timespec="milliseconds").replace("+00:00", "Z"))
+                    k += 1
+                    stop.wait(0.05)
+        server.close()
+
+    thread = threading.Thread(target=serve, daemon=True)
+    thread.start()
+    gap = threading.Event()
+    rx = GnssReceiver(
+        f"socket://127.0.0.1:{port}", on_fix=got.append, on_gap=lambda g: gap.set(),
+        reconnect_min_s=0.05, reconnect_max_s=0.1,
+    )  # fmt: skip
+    try:
+        rx.start()
+        assert gap.wait(10.0)
+        wait_for(lambda: len(got) >= 10)
+    finally:
+        stop.set()
+        rx.close()
+        thread.join(5.0)
+    utcs = [f.utc for f in got]
+    assert utcs == sorted(set(utcs)) and set(utcs) <= set(sent)
+    assert rx.counts["reconnects"] == 1 and all(f.has_position for f in got)
+
+
+def test_spy_url_logs_the_traffic(tmp_path: Path) -> None:
+    spy_log = tmp_path / "spy.txt"
+    done = threading.Event()
+    got: list[Fix] = []
+
+    def on_fix(fix: Fix) -> None:
+        got.append(fix)
+        if len(got) >= 3:
+            done.set()
+
+    sim = PtyReceiver(VirtualReceiver(rate_hz=20), link_dir=tmp_path)
+    with sim, GnssReceiver(f"spy://{sim.port}?file={spy_log}", on_fix=on_fix):
+        assert done.wait(5.0)
+    assert "GGA" in spy_log.read_text()
