@@ -27,7 +27,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from processing.model_contract import DetectError, ModelContractError, load_contract
+from processing.model_contract import DetectError, ModelContract, ModelContractError, load_contract
 
 logger = logging.getLogger(__name__)
 
@@ -82,11 +82,19 @@ class Instance:
 
 @dataclass
 class Detection:
-    """The result for one image: binary mask (uint8 0/255), instance labels (int32, 0 = none)."""
+    """The result for one image: binary mask (uint8 0/255, full size), instance labels (int32 full size,
+    0 = none; None when not asked for) and the instances (label k = ``instances[k-1]``)."""
 
     mask: np.ndarray
-    labels: np.ndarray
+    labels: np.ndarray | None
     instances: list[Instance]
+
+
+@dataclass
+class _Maps:
+    prob: np.ndarray  # (h, w) stock probability
+    center: np.ndarray | None = None  # (h, w) centre heatmap
+    offset: np.ndarray | None = None  # (2, h, w) dx, dy to the centre, grid pixels
 
 
 @dataclass(frozen=True)
@@ -255,15 +263,25 @@ class Detector:
     def probabilities(self, images: Sequence[np.ndarray]) -> list[np.ndarray]:
         """Per-pixel stock probability (float32) of each image: at the working size for the resize
         policy, at the image's own size for tiling. Probability models only."""
+        return [m.prob for m in self._maps(images)]
+
+    def _maps(self, images: Sequence[np.ndarray]) -> list[_Maps]:
         if self.contract.output != "probability":
             raise DetectError(f"{self.path.name} is an instance model; it has no per-pixel probability")
         if self.contract.resize == "tile":
-            return [self._tiled(img) for img in images]
-        out: list[np.ndarray] = []
+            return [_Maps(self._tiled(img)) for img in images]
+        out: list[_Maps] = []
         for start in range(0, len(images), self.batch):
             chunk = [self._prepare(img) for img in images[start : start + self.batch]]
-            (prob,) = self._run(chunk)
-            out += [self._stock_channel(p) for p in prob[: len(chunk)]]
+            outs = self._run(chunk)
+            for i in range(len(chunk)):
+                prob = self._stock_channel(outs[0][i])
+                if self.contract.grouping:
+                    out.append(
+                        _Maps(prob, np.asarray(outs[1][i][0], np.float32), np.asarray(outs[2][i], np.float32))
+                    )
+                else:
+                    out.append(_Maps(prob))
         return out
 
     def _stock_channel(self, p: np.ndarray) -> np.ndarray:
@@ -282,67 +300,68 @@ class Detector:
         tiles = [(y, x) for y in ys for x in xs]
         for start in range(0, len(tiles), self.batch):
             chunk = tiles[start : start + self.batch]
-            (out,) = self._run([self._normalise(rgb[y : y + c.height, x : x + c.width]) for y, x in chunk])
+            (out, *_) = self._run([self._normalise(rgb[y : y + c.height, x : x + c.width]) for y, x in chunk])
             for (y, x), p in zip(chunk, out, strict=False):
                 view = prob[y : y + c.height, x : x + c.width]
                 np.maximum(view, self._stock_channel(p), out=view)
         return prob[:h, :w]
 
     def detect(
-        self, images: Sequence[np.ndarray], full_sizes: Sequence[tuple[int, int]] | None = None
+        self,
+        images: Sequence[np.ndarray],
+        full_sizes: Sequence[tuple[int, int]] | None = None,
+        *,
+        labels: bool = True,
     ) -> list[Detection]:
-        """Masks and instances at ``full_sizes`` (width, height; default: each image's own size)."""
+        """Masks and instances at ``full_sizes`` (width, height; default: each image's own size).
+        ``labels=False`` skips the full-size instance label image (the stage does not need it)."""
         sizes = list(full_sizes) if full_sizes is not None else [(im.shape[1], im.shape[0]) for im in images]
         if len(sizes) != len(images):
             raise ValueError("full_sizes must have one entry per image")
         if self.contract.output == "probability":
-            probs = self.probabilities(images)
-            return [self._from_probability(p, size) for p, size in zip(probs, sizes, strict=True)]
+            maps = self._maps(images)
+            return [self._from_probability(m, size, labels) for m, size in zip(maps, sizes, strict=True)]
         out = []
         for img, size in zip(images, sizes, strict=True):
             masks, scores = self._run([self._prepare(img)])
             out.append(self._from_instances(masks, scores, size))
         return out
 
-    def _from_probability(self, prob: np.ndarray, size: tuple[int, int]) -> Detection:
+    def _from_probability(self, maps: _Maps, size: tuple[int, int], want_labels: bool) -> Detection:
+        """Instances on the probability grid (cheap), the mask at full size from the upsampled
+        probability (sub-pixel edges), full-size labels only when asked."""
         import cv2
 
         c = self.contract
         width, height = size
-        full = (
-            prob
-            if prob.shape == (height, width)
-            else cv2.resize(prob, (width, height), interpolation=cv2.INTER_LINEAR)
-        )
-        binary = (full >= c.threshold).astype(np.uint8)
-        n, labels, stats, centroids = cv2.connectedComponentsWithStats(
-            binary, connectivity=8, ltype=cv2.CV_32S
-        )
-        min_area = c.min_instance_px * (width * height) / (prob.shape[0] * prob.shape[1])
-        # mean probability per component, sampled on the working grid (cheap at 4608x3456)
-        sy = max(1, height // prob.shape[0])
-        sx = max(1, width // prob.shape[1])
-        sub = labels[::sy, ::sx]
-        psub = full[::sy, ::sx]
-        sums = np.bincount(sub.ravel(), weights=psub.ravel(), minlength=n)
-        counts = np.bincount(sub.ravel(), minlength=n)
-        keep = np.zeros(n, bool)
-        instances: list[Instance] = []
-        for k in range(1, n):
-            x, y, w, h, area = (int(v) for v in stats[k])
-            if area < min_area:
-                continue
-            keep[k] = True
-            score = (
-                float(sums[k] / counts[k])
-                if counts[k]
-                else float(full[int(centroids[k][1]), int(centroids[k][0])])
-            )
-            instances.append(Instance(len(instances) + 1, score, area, (x, y, w, h), _xy(centroids[k])))
-        relabel = np.zeros(n, np.int32)
-        relabel[keep] = np.arange(1, int(keep.sum()) + 1)
-        labels = relabel[labels]
-        return Detection((labels > 0).astype(np.uint8) * 255, labels, instances)
+        prob = maps.prob
+        gh, gw = prob.shape
+        fg = prob >= c.threshold
+        if maps.center is not None and maps.offset is not None:
+            grid, scores = group_by_centers(fg, prob, maps.center, maps.offset, c)
+        else:
+            grid, scores = components(fg, prob)
+        grid, scores = _drop_small(grid, scores, c.min_instance_px)
+        sx, sy = width / gw, height / gh
+        instances = _grid_instances(grid, scores, sx, sy)
+        if grid.max() == 0:
+            mask = np.zeros((height, width), np.uint8)
+            return Detection(mask, np.zeros((height, width), np.int32) if want_labels else None, instances)
+        # the kept instances, one grid pixel wider, bound the upsampled mask (dropped specks vanish)
+        keep = cv2.dilate((grid > 0).astype(np.uint8), np.ones((3, 3), np.uint8))
+        p8: Any = np.round(np.where(keep > 0, prob, 0.0) * 255).astype(np.uint8)
+        if (gh, gw) != (height, width):
+            p8 = cv2.resize(p8, (width, height), interpolation=cv2.INTER_LINEAR)
+        thr = max(1, int(np.ceil(c.threshold * 255 - 1e-6)))
+        mask = cv2.threshold(p8, thr - 1, 255, cv2.THRESH_BINARY)[1]
+        full_labels = None
+        if want_labels:
+            filled: Any = grid.astype(np.uint16)
+            filled = np.where(filled > 0, filled, cv2.dilate(filled, np.ones((3, 3), np.uint8)))
+            if (gh, gw) != (height, width):
+                filled = cv2.resize(filled, (width, height), interpolation=cv2.INTER_NEAREST)
+            full_labels = np.where(mask > 0, filled, 0).astype(np.int32)
+        return Detection(mask, full_labels, instances)
 
     def _from_instances(self, masks: np.ndarray, scores: np.ndarray, size: tuple[int, int]) -> Detection:
         import cv2
@@ -391,8 +410,79 @@ class Detector:
         return Detection((labels > 0).astype(np.uint8) * 255, labels, final)
 
 
-def _xy(c: np.ndarray) -> tuple[float, float]:
-    return round(float(c[0]), 2), round(float(c[1]), 2)
+def components(fg: np.ndarray, prob: np.ndarray) -> tuple[np.ndarray, list[float]]:
+    """8-connected components of ``fg``; score = mean probability."""
+    import cv2
+
+    n, labels = cv2.connectedComponents(fg.astype(np.uint8), connectivity=8, ltype=cv2.CV_32S)
+    sums = np.bincount(labels.ravel(), weights=prob.ravel(), minlength=n)
+    counts = np.bincount(labels.ravel(), minlength=n)
+    return labels, [float(sums[k] / max(counts[k], 1)) for k in range(1, n)]
+
+
+def center_peaks(center: np.ndarray, threshold: float, nms_px: int, max_k: int) -> np.ndarray:
+    """(K, 2) x, y of the heatmap's local maxima >= threshold, strongest first, >= nms_px apart."""
+    import cv2
+
+    k = nms_px | 1
+    local = center >= cv2.dilate(center, np.ones((k, k), np.uint8))
+    ys, xs = np.nonzero(local & (center >= threshold))
+    order = np.argsort(-center[ys, xs], kind="stable")
+    kept: list[tuple[int, int]] = []
+    for i in order:
+        x, y = int(xs[i]), int(ys[i])
+        if all((x - a) ** 2 + (y - b) ** 2 >= nms_px**2 for a, b in kept):  # plateaus give twins
+            kept.append((x, y))
+            if len(kept) >= max_k:
+                break
+    return np.asarray(kept, np.float32).reshape(-1, 2)
+
+
+def group_by_centers(
+    fg: np.ndarray, prob: np.ndarray, center: np.ndarray, offset: np.ndarray, c: ModelContract
+) -> tuple[np.ndarray, list[float]]:
+    """Each stock pixel joins the centre peak nearest to (pixel + its offset); score = peak x mean prob."""
+    peaks = center_peaks(center, c.center_threshold, c.center_nms_px, c.max_instances)
+    if not len(peaks):
+        return components(fg, prob)
+    ys, xs = np.nonzero(fg)
+    tx = xs + offset[0, ys, xs]
+    ty = ys + offset[1, ys, xs]
+    d2 = (tx[:, None] - peaks[None, :, 0]) ** 2 + (ty[:, None] - peaks[None, :, 1]) ** 2
+    owner = np.argmin(d2, axis=1) if len(ys) else np.zeros(0, np.int64)
+    labels = np.zeros(fg.shape, np.int32)
+    labels[ys, xs] = owner + 1
+    n = len(peaks) + 1
+    sums = np.bincount(labels.ravel(), weights=prob.ravel(), minlength=n)
+    counts = np.bincount(labels.ravel(), minlength=n)
+    heat = center[peaks[:, 1].astype(int), peaks[:, 0].astype(int)]
+    return labels, [float(heat[k - 1] * sums[k] / max(counts[k], 1)) for k in range(1, n)]
+
+
+def _drop_small(labels: np.ndarray, scores: list[float], min_px: int) -> tuple[np.ndarray, list[float]]:
+    """Remove empty and small instances, renumber 1..n in order of descending score."""
+    n = len(scores) + 1
+    counts = np.bincount(labels.ravel(), minlength=n)
+    keep = [k for k in range(1, n) if counts[k] > 0 and counts[k] >= min_px]
+    keep.sort(key=lambda k: -scores[k - 1])
+    relabel = np.zeros(n, np.int32)
+    relabel[keep] = np.arange(1, len(keep) + 1)
+    return relabel[labels], [scores[k - 1] for k in keep]
+
+
+def _grid_instances(grid: np.ndarray, scores: list[float], sx: float, sy: float) -> list[Instance]:
+    """Instance records in full-image pixels from the grid labels (area, bbox and centroid scaled)."""
+    out = []
+    for k, score in enumerate(scores, start=1):
+        ys, xs = np.nonzero(grid == k)
+        x0, y0 = int(np.floor(xs.min() * sx)), int(np.floor(ys.min() * sy))
+        x1, y1 = int(np.ceil((xs.max() + 1) * sx)), int(np.ceil((ys.max() + 1) * sy))
+        cx, cy = (xs.mean() + 0.5) * sx - 0.5, (ys.mean() + 0.5) * sy - 0.5
+        area = int(round(len(xs) * sx * sy))
+        out.append(
+            Instance(k, round(score, 4), area, (x0, y0, x1 - x0, y1 - y0), (round(cx, 2), round(cy, 2)))
+        )
+    return out
 
 
 def _tile_starts(total: int, tile: int, overlap: int) -> list[int]:
@@ -506,7 +596,7 @@ def detect_images(
 
         def flush() -> None:
             nonlocal done
-            dets = detector.detect([b[1] for b in batch], [b[2] for b in batch])
+            dets = detector.detect([b[1] for b in batch], [b[2] for b in batch], labels=False)
             for (p, _, size), det in zip(batch, dets, strict=True):
                 writes.append(pool.submit(write_mask, out_dir / mask_name(p), det.mask))
                 records[p.name] = _image_record(p, size, det)

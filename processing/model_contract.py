@@ -27,6 +27,16 @@ optional
   ``vinemap.input_name``           input tensor name (default: the model's only input)
   ``vinemap.probability_output``   probability tensor name (default: the first output)
   ``vinemap.stock_channel``        channel of the stock class in a multi-channel output (default 0)
+  ``vinemap.center_output`` and ``vinemap.offset_output``   (probability models, resize policy) instance
+                                   grouping, as Panoptic-DeepLab does: a stock-centre heatmap ``[N, 1, H, W]``
+                                   (0..1) and per-pixel offsets ``[N, 2, H, W]`` (dx, dy in working-resolution
+                                   pixels, from the pixel to the centre of its stock). Stock pixels go to the
+                                   nearest centre peak after adding their offset; so touching stocks split and
+                                   one stock cut in two by an occluder stays one. Without them, instances
+                                   are the 8-connected components of the mask.
+  ``vinemap.center_threshold``     smallest centre peak kept (default 0.2)
+  ``vinemap.center_nms_px``        peaks closer than this (working pixels) are one (default 7)
+  ``vinemap.max_instances``        most instances per image (default 64)
   ``vinemap.masks_output`` / ``vinemap.scores_output``   instance tensors (default ``masks``, ``scores``)
   ``vinemap.mask_threshold``       instance-mask binarisation (default 0.5)
   ``vinemap.min_instance_px``      smallest instance kept, in pixels at the working resolution (default 0)
@@ -80,6 +90,11 @@ class ModelContract:
     input_name: str | None = None
     probability_output: str | None = None
     stock_channel: int = 0
+    center_output: str | None = None
+    offset_output: str | None = None
+    center_threshold: float = 0.2
+    center_nms_px: int = 7
+    max_instances: int = 64
     masks_output: str = "masks"
     scores_output: str = "scores"
     min_instance_px: int = 0
@@ -156,6 +171,16 @@ class ModelContract:
         score_threshold = num("score_threshold", 0.5, 0.0, 1.0)
         mask_threshold = num("mask_threshold", 0.5, 0.0, 1.0)
         stock_channel = int(num("stock_channel", 0, 0, 1 << 16, integer=True))
+        center_threshold = num("center_threshold", 0.2, 0.0, 1.0)
+        center_nms_px = int(num("center_nms_px", 7, 1, 255, integer=True))
+        max_instances = int(num("max_instances", 64, 1, 65535, integer=True))
+        grouping = [k for k in ("center_output", "offset_output") if vm.get(k)]
+        if len(grouping) == 1:
+            bad(grouping[0], "center_output and offset_output come together")
+        elif grouping and kind != "probability":
+            bad("center_output", "centre grouping belongs to probability models")
+        elif grouping and resize != "resize":
+            bad("center_output", "centre grouping needs the resize policy (offsets do not cross tiles)")
         min_instance_px = int(num("min_instance_px", 0, 0, 1 << 40, integer=True))
         tile_overlap = 32
         if resize == "tile":  # only a tiling model's overlap must fit inside its tiles
@@ -173,6 +198,7 @@ class ModelContract:
             raise ModelContractError(f"{source} has an invalid vinemap model contract: " + "; ".join(errors))
         known = set(BASE_KEYS) | {k for keys in KIND_KEYS.values() for k in keys} | {
             "mask_threshold", "input_name", "probability_output", "stock_channel", "masks_output",
+            "center_output", "offset_output", "center_threshold", "center_nms_px", "max_instances",
             "scores_output", "min_instance_px", "tile_overlap", "max_batch", "name", "description",
         }  # fmt: skip
         return cls(
@@ -190,6 +216,11 @@ class ModelContract:
             input_name=vm.get("input_name") or None,
             probability_output=vm.get("probability_output") or None,
             stock_channel=stock_channel,
+            center_output=vm.get("center_output") or None,
+            offset_output=vm.get("offset_output") or None,
+            center_threshold=center_threshold,
+            center_nms_px=center_nms_px,
+            max_instances=max_instances,
             masks_output=vm.get("masks_output", "masks"),
             scores_output=vm.get("scores_output", "scores"),
             min_instance_px=min_instance_px,
@@ -222,6 +253,14 @@ class ModelContract:
             props["threshold"] = f"{self.threshold:g}"
             if self.probability_output:
                 props["probability_output"] = self.probability_output
+            if self.center_output and self.offset_output:
+                props.update(
+                    center_output=self.center_output,
+                    offset_output=self.offset_output,
+                    center_threshold=f"{self.center_threshold:g}",
+                    center_nms_px=str(self.center_nms_px),
+                    max_instances=str(self.max_instances),
+                )
         else:
             props["score_threshold"] = f"{self.score_threshold:g}"
             props["masks_output"] = self.masks_output
@@ -268,6 +307,18 @@ class ModelContract:
             else:
                 problems += self._check_probability(list(by_out[name]))
             out_names = (name,)
+            if self.grouping:
+                for key, label, channels in (
+                    (self.center_output, "centre", 1),
+                    (self.offset_output, "offset", 2),
+                ):
+                    if key not in by_out:
+                        problems.append(
+                            f"{label} output {key!r} not in the graph (outputs: {sorted(by_out)})"
+                        )
+                    else:
+                        problems += self._check_map(list(by_out[key]), label, channels)
+                out_names = (name, str(self.center_output), str(self.offset_output))
         else:
             for name in (self.masks_output, self.scores_output):
                 if name not in by_out:
@@ -316,6 +367,20 @@ class ModelContract:
                 f"probability output size {w}x{h} differs from the working size {self.width}x{self.height}"
             ]
         return []
+
+    def _check_map(self, shape: list[Dim], label: str, channels: int) -> list[str]:
+        if len(shape) != 4:
+            return [f"{label} output has rank {len(shape)}, expected [N, {channels}, H, W]"]
+        if isinstance(shape[1], int) and shape[1] != channels:
+            return [f"{label} output has {shape[1]} channels, expected {channels}"]
+        if not self._spatial_ok(shape[2], shape[3]):
+            return [f"{label} output size {shape[3]}x{shape[2]} differs from {self.width}x{self.height}"]
+        return []
+
+    @property
+    def grouping(self) -> bool:
+        """Instances from centre peaks and offsets (else connected components)."""
+        return bool(self.center_output and self.offset_output)
 
     def _check_instances(self, masks: list[Dim], scores: list[Dim]) -> list[str]:
         out = []

@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from processing.detect import DetectError, cpu_count, list_images, mask_name, read_rgb
+from processing.detect import DetectError, cpu_count, read_rgb
 from processing.model_contract import ModelContract
 
 logger = logging.getLogger(__name__)
@@ -42,14 +42,15 @@ class TrainConfig:
     minutes: float = 15.0
     epochs: int | None = None
     batch: int = 8
+    crop: tuple[int, int] | None = (256, 192)  # training crops of the working-size images (speed)
     lr: float = 3e-3
     weight_decay: float = 1e-4
     base: int = 16  # channels of the first level; levels: base, 2b, 4b, 6b
     threads: int | None = None
     seed: int = 0
-    threshold: float = 0.5
     min_instance_px: int = 40  # at the working resolution
-    val_every_s: float = 120.0
+    sigma_px: float = 5.0  # centre heatmap Gaussian, working pixels
+    val_every_s: float = 180.0
 
 
 # -- data ---------------------------------------------------------------------------------------------
@@ -58,16 +59,9 @@ class TrainConfig:
 @dataclass
 class Dataset:
     images: np.ndarray  # uint8 [N, h, w, 3] RGB at the working size
-    targets: np.ndarray  # float32 [N, h, w] stock share of each working pixel (soft labels)
+    targets: np.ndarray  # float16 [N, h, w] stock share of each working pixel (soft labels)
+    ids: np.ndarray  # uint16 [N, h, w] instance per working pixel (nearest), 0 none
     names: list[str]
-
-
-def _resize(a: np.ndarray, size: tuple[int, int]) -> np.ndarray:
-    import cv2
-
-    if (a.shape[1], a.shape[0]) == size:
-        return a
-    return cv2.resize(a, size, interpolation=cv2.INTER_AREA)
 
 
 def load_dataset(data: Sequence[str | Path], size: tuple[int, int], image_root: str | Path | None = None,
@@ -75,78 +69,109 @@ def load_dataset(data: Sequence[str | Path], size: tuple[int, int], image_root: 
     """Every labelled image of ``data`` (pass folders, folders of pass folders, COCO JSON), at ``size``."""
     import cv2
 
-    pairs: list[tuple[Path, Callable[..., np.ndarray]]] = []
+    from processing.detect_eval import load_samples
+
+    samples = []
     for item in data:
-        p = Path(item)
-        if p.is_file() and p.suffix.lower() == ".json":
-            from processing.coco import load_coco
-
-            for im in load_coco(p, image_root):
-                pairs.append((im.path, im.mask))
-            continue
-        folders = (
-            [p]
-            if (p / "images").is_dir()
-            else sorted(q for q in p.iterdir() if (q / "images").is_dir())
-            if p.is_dir()
-            else []
-        )
-        if not folders:
-            raise TrainError(
-                f"{p} is neither a pass folder (images/ + masks/), a folder of them, nor a COCO JSON"
-            )
-        for folder in folders:
-            for img in list_images(folder / "images"):
-                mpath = folder / "masks" / mask_name(img)
-                if not mpath.exists():
-                    raise TrainError(f"no truth mask for {img} (expected {mpath})")
-
-                def load(mpath: Path = mpath) -> np.ndarray:
-                    m = cv2.imread(str(mpath), cv2.IMREAD_GRAYSCALE)
-                    if m is None:
-                        raise TrainError(f"cannot read mask {mpath}")
-                    return m > 0
-
-                pairs.append((img, load))
-    if not pairs:
+        try:
+            samples += load_samples(item, image_root)
+        except (DetectError, ValueError) as err:
+            raise TrainError(str(err)) from err
+    if not samples:
         raise TrainError("no labelled images in " + ", ".join(map(str, data)))
-    images = np.empty((len(pairs), size[1], size[0], 3), np.uint8)
-    targets = np.empty((len(pairs), size[1], size[0]), np.float32)
-    for i, (img, load) in enumerate(pairs):
-        rgb, full = read_rgb(img, size)
-        mask = load()
-        if mask.shape != (full[1], full[0]):
+    n = len(samples)
+    images = np.empty((n, size[1], size[0], 3), np.uint8)
+    targets = np.empty((n, size[1], size[0]), np.float16)
+    ids = np.empty((n, size[1], size[0]), np.uint16)
+    for i, s in enumerate(samples):
+        rgb, full = read_rgb(s.image, size)
+        labels, ignore = s.truth()
+        if labels.shape != (full[1], full[0]):
             raise TrainError(
-                f"mask of {img} is {mask.shape[1]}x{mask.shape[0]}, the image {full[0]}x{full[1]}"
+                f"truth of {s.image} is {labels.shape[1]}x{labels.shape[0]}, the image {full[0]}x{full[1]}"
             )
-        images[i] = _resize(rgb, size)
-        targets[i] = _resize(mask.astype(np.float32), size)
+        mask = (labels > 0) if ignore is None else (labels > 0) | ignore
+        images[i] = (
+            rgb
+            if (rgb.shape[1], rgb.shape[0]) == size
+            else cv2.resize(rgb, size, interpolation=cv2.INTER_AREA)
+        )
+        targets[i] = cv2.resize(mask.astype(np.float32), size, interpolation=cv2.INTER_AREA)
+        _, dense = np.unique(labels, return_inverse=True)  # any id range -> 0..K (0 stays background)
+        dense = dense.reshape(labels.shape).astype(np.uint16)
+        ids[i] = cv2.resize(dense, size, interpolation=cv2.INTER_NEAREST)
         if log and (i + 1) % 200 == 0:
-            log(f"loaded {i + 1}/{len(pairs)} images")
-    return Dataset(images, targets, [str(p) for p, _ in pairs])
+            log(f"loaded {i + 1}/{n} images")
+    return Dataset(images, targets, ids, [str(s.image) for s in samples])
+
+
+def make_targets(ids: np.ndarray, sigma: float, min_px: int) -> tuple[np.ndarray, np.ndarray]:
+    """Centre heatmap (h, w) and offsets (2, h, w) in pixels from each stock pixel to the centre of mass
+    of its stock's visible pixels; stocks under ``min_px`` get offsets but no centre."""
+    h, w = ids.shape
+    flat = ids.ravel().astype(np.int64)
+    n = int(flat.max()) + 1
+    ys, xs = np.divmod(np.arange(h * w), w)
+    counts = np.bincount(flat, minlength=n).astype(np.float64)
+    cx = np.bincount(flat, weights=xs, minlength=n) / np.maximum(counts, 1)
+    cy = np.bincount(flat, weights=ys, minlength=n) / np.maximum(counts, 1)
+    offset = np.zeros((2, h, w), np.float32)
+    fg = flat > 0
+    offset[0].ravel()[fg] = (cx[flat[fg]] - xs[fg]).astype(np.float32)
+    offset[1].ravel()[fg] = (cy[flat[fg]] - ys[fg]).astype(np.float32)
+    heat = np.zeros((h, w), np.float32)
+    r = int(3 * sigma) + 1
+    for k in range(1, n):
+        if counts[k] < max(1, min_px):
+            continue
+        x0, y0 = int(round(cx[k])), int(round(cy[k]))
+        xa, xb, ya, yb = max(0, x0 - r), min(w, x0 + r + 1), max(0, y0 - r), min(h, y0 + r + 1)
+        if xa >= xb or ya >= yb:
+            continue
+        gx = np.exp(-((np.arange(xa, xb) - cx[k]) ** 2) / (2 * sigma**2))
+        gy = np.exp(-((np.arange(ya, yb) - cy[k]) ** 2) / (2 * sigma**2))
+        np.maximum(heat[ya:yb, xa:xb], np.outer(gy, gx), out=heat[ya:yb, xa:xb])
+    return heat, offset
 
 
 # -- augmentation (numpy / OpenCV, at the working size) -----------------------------------------------
 
 
-def augment(rng: np.random.Generator, img: Any, target: Any) -> tuple[np.ndarray, np.ndarray]:
-    """One random variant of (image, target): geometry on both, photometry on the image."""
+def augment(rng: np.random.Generator, img: Any, target: Any, ids: Any,
+            crop: tuple[int, int] | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
+    """One random variant of (image, soft mask, ids): geometry on all three (ids by nearest), then an
+    optional random crop, photometry on the image."""
     import cv2
 
     x: Any
     h, w = target.shape
+    target = target.astype(np.float32)
     if rng.random() < 0.5:
-        img, target = img[:, ::-1], target[:, ::-1]
+        img, target, ids = img[:, ::-1], target[:, ::-1], ids[:, ::-1]
     if rng.random() < 0.7:  # zoom and shift (distance to the row and camera height vary)
         s = float(np.exp(rng.uniform(np.log(0.8), np.log(1.3))))
         angle = float(rng.normal(0, 3))
         m = cv2.getRotationMatrix2D((w / 2, h / 2), angle, s).astype(np.float64)
         m[:, 2] += rng.uniform(-0.1, 0.1, 2) * np.array([w, h], np.float64)
-        img = cv2.warpAffine(
-            np.ascontiguousarray(img), m, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT
+
+        def warp(a: Any, interp: int) -> Any:
+            return cv2.warpAffine(
+                np.ascontiguousarray(a), m, (w, h), flags=interp, borderMode=cv2.BORDER_REFLECT
+            )
+
+        img, target, ids = (
+            warp(img, cv2.INTER_LINEAR),
+            warp(target, cv2.INTER_LINEAR),
+            warp(ids, cv2.INTER_NEAREST),
         )
-        target = cv2.warpAffine(np.ascontiguousarray(target), m, (w, h), flags=cv2.INTER_LINEAR,
-                                borderMode=cv2.BORDER_REFLECT)  # fmt: skip
+    if crop is not None and (crop[0] < w or crop[1] < h):
+        cw, ch = min(crop[0], w), min(crop[1], h)
+        x0, y0 = int(rng.integers(0, w - cw + 1)), int(rng.integers(0, h - ch + 1))
+        img, target, ids = (
+            img[y0 : y0 + ch, x0 : x0 + cw],
+            target[y0 : y0 + ch, x0 : x0 + cw],
+            ids[y0 : y0 + ch, x0 : x0 + cw],
+        )
     x = np.ascontiguousarray(img).astype(np.float32)
     if rng.random() < 0.8:  # colour: white balance, saturation, hue
         x *= rng.uniform(0.85, 1.15, 3).astype(np.float32)
@@ -176,7 +201,7 @@ def augment(rng: np.random.Generator, img: Any, target: Any) -> tuple[np.ndarray
         ok, buf = cv2.imencode(".jpg", out, [cv2.IMWRITE_JPEG_QUALITY, int(rng.integers(35, 95))])
         if ok:
             out = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED)
-    return out, np.ascontiguousarray(target)
+    return out, np.ascontiguousarray(target), np.ascontiguousarray(ids)
 
 
 def to_input(images: np.ndarray) -> np.ndarray:
@@ -188,10 +213,13 @@ def to_input(images: np.ndarray) -> np.ndarray:
 
 # -- the network --------------------------------------------------------------------------------------
 
+OFFSET_SCALE = 32.0  # the offset channels predict pixels / 32 (keeps the raw outputs near 1)
+
 
 def build_net(base: int = 16) -> Any:
-    """A small U-Net: 4 levels (1/2 .. 1/16), bilinear upsampling, a full-resolution head that also
-    sees the input image (sharp edges). ~0.3 M parameters at base 16."""
+    """A small U-Net: 4 levels (1/2 .. 1/16, the last dilated), bilinear upsampling, a light head at the
+    working resolution that also sees the input image (sharp edges). Four output channels: stock logit,
+    centre heatmap (linear), offset x and y (/ OFFSET_SCALE). ~0.4 M parameters at base 16."""
     import torch
     from torch import nn
     from torch.nn import functional as F  # noqa: N812
@@ -208,14 +236,16 @@ def build_net(base: int = 16) -> Any:
     class UNet(nn.Module):
         def __init__(self) -> None:
             super().__init__()
-            self.d1 = nn.Sequential(block(3, c1, 2), block(c1, c1))  # 1/2
+            self.d1 = block(3, c1, 2)  # 1/2
             self.d2 = nn.Sequential(block(c1, c2, 2), block(c2, c2))  # 1/4
             self.d3 = nn.Sequential(block(c2, c3, 2), block(c3, c3))  # 1/8
-            self.d4 = nn.Sequential(block(c3, c4, 2), block(c4, c4, dilation=2), block(c4, c4))  # 1/16
+            self.d4 = nn.Sequential(
+                block(c3, c4, 2), block(c4, c4, dilation=2), block(c4, c4, dilation=4)
+            )  # 1/16
             self.u3 = block(c4 + c3, c3)
             self.u2 = block(c3 + c2, c2)
             self.u1 = block(c2 + c1, c1)
-            self.head = nn.Sequential(block(c1 + 3, 8), nn.Conv2d(8, 1, 1))
+            self.head = nn.Sequential(block(c1 + 3, 12), nn.Conv2d(12, 4, 1))
 
         @staticmethod
         def up(x: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
@@ -229,7 +259,7 @@ def build_net(base: int = 16) -> Any:
             y = self.u3(torch.cat([self.up(e4, e3), e3], 1))
             y = self.u2(torch.cat([self.up(y, e2), e2], 1))
             y = self.u1(torch.cat([self.up(y, e1), e1], 1))
-            return self.head(torch.cat([self.up(y, x), x], 1))  # logits [N, 1, h, w]
+            return self.head(torch.cat([self.up(y, x), x], 1))  # [N, 4, h, w]
 
     return UNet()
 
@@ -245,23 +275,58 @@ def _import_torch() -> Any:
     return torch
 
 
-def _iou_at(probs: np.ndarray, targets: np.ndarray, thr: float) -> float:
-    p = probs >= thr
-    t = targets >= 0.5
-    union = (p | t).sum()
-    return float((p & t).sum() / union) if union else float("nan")
-
-
-def predict(net: Any, images: np.ndarray, batch: int = 16) -> np.ndarray:
-    """Stock probability [N, h, w] of uint8 images with a torch net (eval mode)."""
+def predict(net: Any, images: np.ndarray, batch: int = 16) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(prob [N, h, w], centre [N, h, w], offset [N, 2, h, w] pixels) of uint8 images, torch net in eval mode."""
     torch = _import_torch()
     net.eval()
-    out = []
+    probs, centers, offsets = [], [], []
     with torch.no_grad():
         for i in range(0, len(images), batch):
-            x = torch.from_numpy(to_input(images[i : i + batch]))
-            out.append(torch.sigmoid(net(x))[:, 0].numpy())
-    return np.concatenate(out) if out else np.zeros((0,) + images.shape[1:3], np.float32)
+            y = net(torch.from_numpy(to_input(images[i : i + batch])))
+            probs.append(torch.sigmoid(y[:, 0]).numpy())
+            centers.append(y[:, 1].clamp(0, 1).numpy())
+            offsets.append((y[:, 2:4] * OFFSET_SCALE).numpy())
+    return np.concatenate(probs), np.concatenate(centers), np.concatenate(offsets)
+
+
+def _score(data: Dataset, maps: tuple[np.ndarray, np.ndarray, np.ndarray], contract: ModelContract,
+           min_fraction: float = 0.001) -> dict[str, float]:  # fmt: skip
+    """Working-resolution figures of ``contract``'s thresholds on labelled data (as ``vinemap detect
+    eval`` counts them, but on the grid): mask IoU, precision, recall, F1."""
+    from processing.detect import _drop_small, group_by_centers
+    from processing.detect_eval import match_image
+
+    probs, centers, offsets = maps
+    inter = union = tp = fp = n_truth = 0
+    for i in range(len(probs)):
+        fg = probs[i] >= contract.threshold
+        t = data.targets[i] >= 0.5
+        inter += int((fg & t).sum())
+        union += int((fg | t).sum())
+        grid, scores = group_by_centers(fg, probs[i], centers[i], offsets[i], contract)
+        grid, scores = _drop_small(grid, scores, contract.min_instance_px)
+        got, nt, _ = match_image(grid, scores, data.ids[i].astype(np.int32), None, min_fraction * fg.size)
+        tp += sum(g.tp for g in got)
+        fp += sum(not g.tp for g in got)
+        n_truth += nt
+    precision = tp / max(tp + fp, 1)
+    recall = tp / max(n_truth, 1)
+    return {
+        "iou": inter / max(union, 1),
+        "precision": precision,
+        "recall": recall,
+        "f1": 2 * precision * recall / max(precision + recall, 1e-9),
+    }
+
+
+def _contract(cfg: TrainConfig, threshold: float, center_threshold: float, description: str) -> ModelContract:
+    return ModelContract(
+        width=cfg.width, height=cfg.height, channels="RGB", mean=MEAN, std=STD, layout="NCHW",
+        output="probability", resize="resize", threshold=threshold, min_instance_px=cfg.min_instance_px,
+        max_batch=8, probability_output="prob", center_output="center", offset_output="offset",
+        center_threshold=center_threshold, center_nms_px=7, max_instances=64,
+        name=f"vinemap-stock-unet{cfg.base}-{cfg.width}x{cfg.height}", description=description,
+    )  # fmt: skip
 
 
 def train(
@@ -273,7 +338,7 @@ def train(
     image_root: str | Path | None = None,
     log: Callable[[str], None] = logger.info,
 ) -> dict[str, Any]:
-    """Train on ``data``, pick the threshold on ``val`` (else on the training images), export to ``out``."""
+    """Train on ``data``; pick the thresholds on ``val`` (else on the training images); export to ``out``."""
     torch = _import_torch()
     cfg = cfg or TrainConfig()
     size = (cfg.width, cfg.height)
@@ -292,13 +357,13 @@ def train(
     t0 = time.monotonic()
     step = epoch = 0
     n = len(train_set.images)
+    batch = min(cfg.batch, n)
     last_val = t0
-    best: tuple[float, dict[str, Any] | None] = (-1.0, None)
-    losses: list[float] = []
+    losses: list[list[float]] = []
     done = False
     while not done:
         order = rng.permutation(n)
-        for start in range(0, n - min(cfg.batch, n) + 1, cfg.batch):
+        for start in range(0, n - batch + 1, batch):
             elapsed = time.monotonic() - t0
             if elapsed >= budget:
                 done = True
@@ -307,51 +372,60 @@ def train(
             warm = min(1.0, (step + 1) / 50)
             for g in opt.param_groups:
                 g["lr"] = cfg.lr * warm * (0.02 + 0.98 * 0.5 * (1 + math.cos(math.pi * frac)))
-            idx = order[start : start + cfg.batch]
-            pairs = [augment(rng, train_set.images[i], train_set.targets[i]) for i in idx]
-            x = torch.from_numpy(to_input(np.stack([p[0] for p in pairs])))
-            y = torch.from_numpy(np.stack([p[1] for p in pairs]))[:, None]
+            xs, ms, hs, os_ = [], [], [], []
+            for i in order[start : start + batch]:
+                img, m, ids = augment(
+                    rng, train_set.images[i], train_set.targets[i], train_set.ids[i], cfg.crop
+                )
+                heat, off = make_targets(ids, cfg.sigma_px, cfg.min_instance_px // 4)
+                xs.append(img)
+                ms.append(m)
+                hs.append(heat)
+                os_.append(np.concatenate([off, (ids > 0)[None].astype(np.float32)]))
+            x = torch.from_numpy(to_input(np.stack(xs)))
+            mask_t = torch.from_numpy(np.stack(ms))[:, None]
+            heat_t = torch.from_numpy(np.stack(hs))[:, None]
+            off_t = torch.from_numpy(np.stack(os_))
             net.train()
-            logits = net(x)
-            loss = _loss(torch, logits, y)
+            parts = _loss(torch, net(x), mask_t, heat_t, off_t)
+            loss = parts[0] + parts[1] + parts[2]
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
-            losses.append(float(loss))
+            losses.append([float(p.detach()) for p in parts])
             step += 1
             if step % 50 == 0:
-                log(f"step {step} epoch {epoch} loss {np.mean(losses[-50:]):.4f} lr {opt.param_groups[0]['lr']:.2e} "
-                    f"{elapsed:.0f}/{budget:.0f} s")  # fmt: skip
+                m_seg, m_heat, m_off = np.mean(losses[-50:], axis=0)
+                log(f"step {step} epoch {epoch} loss mask {m_seg:.3f} centre {m_heat:.3f} offset {m_off:.3f} "
+                    f"lr {opt.param_groups[0]['lr']:.2e} {elapsed:.0f}/{budget:.0f} s")  # fmt: skip
             if val_set is not None and time.monotonic() - last_val >= cfg.val_every_s:
+                f = _score(val_set, predict(net, val_set.images), _contract(cfg, 0.5, 0.2, ""))
+                log(f"validation at step {step}: " + ", ".join(f"{k} {v:.4f}" for k, v in f.items()))
                 last_val = time.monotonic()
-                iou = _iou_at(predict(net, val_set.images), val_set.targets, cfg.threshold)
-                log(f"validation IoU {iou:.4f} at step {step}")
-                if frac > 0.5 and iou > best[0]:  # keep the best of the second half
-                    best = (iou, {k: v.detach().clone() for k, v in net.state_dict().items()})
         epoch += 1
         if cfg.epochs is not None and epoch >= cfg.epochs:
             done = True
-    if val_set is not None:
-        final = _iou_at(predict(net, val_set.images), val_set.targets, cfg.threshold)
-        if best[1] is not None and best[0] > final:
-            log(f"keeping the checkpoint with validation IoU {best[0]:.4f} (last {final:.4f})")
-            net.load_state_dict(best[1])
     pick = val_set or train_set
-    probs = predict(net, pick.images)
-    thresholds = np.round(np.arange(0.3, 0.71, 0.05), 2)
-    ious = [_iou_at(probs, pick.targets, float(t)) for t in thresholds]
-    threshold = float(thresholds[int(np.nanargmax(ious))])
-    log(f"threshold {threshold} (IoU {max(ious):.4f} on {'validation' if val_set else 'training'} images)")
-    contract = ModelContract(
-        width=cfg.width, height=cfg.height, channels="RGB", mean=MEAN, std=STD, layout="NCHW",
-        output="probability", resize="resize", threshold=threshold, min_instance_px=cfg.min_instance_px,
-        max_batch=8, name=f"vinemap-stock-unet{cfg.base}-{cfg.width}x{cfg.height}",
-        description=f"U-Net (base {cfg.base}, {n_params} parameters) trained {time.strftime('%Y-%m-%d')} on "
-        f"{n} images for {step} steps; synthetic-vineyard renders are not real vineyards",
-    )  # fmt: skip
+    maps = predict(net, pick.images)
+    best: tuple[float, float, float, dict[str, float]] | None = None
+    for thr in (0.4, 0.5, 0.6):
+        for cthr in (0.1, 0.2, 0.3, 0.4):
+            f = _score(pick, maps, _contract(cfg, thr, cthr, ""))
+            key = f["f1"] + f["iou"]
+            if best is None or key > best[0]:
+                best = (key, thr, cthr, f)
+    assert best is not None
+    _, threshold, center_threshold, figures = best
+    log(f"thresholds: mask {threshold}, centre {center_threshold} on {'validation' if val_set else 'training'} "
+        "images: " + ", ".join(f"{k} {v:.4f}" for k, v in figures.items()))  # fmt: skip
+    description = (
+        f"U-Net (base {cfg.base}, {n_params} parameters) with centre/offset grouping, trained "
+        f"{time.strftime('%Y-%m-%d')} on {n} images for {step} steps; synthetic-vineyard renders, not real vineyards"
+    )
+    contract = _contract(cfg, threshold, center_threshold, description)
     out = Path(out)
     export_onnx(net, out, contract, sample=pick.images[: min(4, len(pick.images))])
-    result = {
+    return {
         "model": str(out),
         "bytes": out.stat().st_size,
         "parameters": int(n_params),
@@ -360,20 +434,25 @@ def train(
         "train_images": n,
         "val_images": len(val_set.images) if val_set else 0,
         "threshold": threshold,
-        "val_iou_working_res": float(max(ious)) if val_set else None,
+        "center_threshold": center_threshold,
+        "working_res_figures": figures,
         "seconds": round(time.monotonic() - t0, 1),
         "config": asdict(cfg),
     }
-    return result
 
 
-def _loss(torch: Any, logits: Any, target: Any) -> Any:
-    """BCE + soft Dice (the stock is a small share of the picture; Dice keeps thin arms in play)."""
-    bce = torch.nn.functional.binary_cross_entropy_with_logits(logits, target)
+def _loss(torch: Any, y: Any, mask: Any, heat: Any, off: Any) -> tuple[Any, Any, Any]:
+    """Mask: BCE + soft Dice (stocks are a small share of the picture; Dice keeps thin arms in play).
+    Centre: MSE x 200 on the heatmap; offsets: L1 x 0.01 in pixels over stock pixels (Panoptic-DeepLab)."""
+    logits = y[:, :1]
+    bce = torch.nn.functional.binary_cross_entropy_with_logits(logits, mask)
     p = torch.sigmoid(logits)
-    inter = (p * target).sum(dim=(1, 2, 3))
-    dice = 1 - (2 * inter + 1) / (p.sum(dim=(1, 2, 3)) + target.sum(dim=(1, 2, 3)) + 1)
-    return bce + dice.mean()
+    inter = (p * mask).sum(dim=(1, 2, 3))
+    dice = 1 - (2 * inter + 1) / (p.sum(dim=(1, 2, 3)) + mask.sum(dim=(1, 2, 3)) + 1)
+    heat_loss = 200.0 * torch.mean((y[:, 1:2] - heat) ** 2)
+    weight = off[:, 2:3]
+    l1 = (torch.abs(y[:, 2:4] * OFFSET_SCALE - off[:, :2]) * weight).sum() / weight.sum().clamp(min=1.0)
+    return bce + dice.mean(), heat_loss, 0.01 * l1
 
 
 # -- export -------------------------------------------------------------------------------------------
@@ -382,7 +461,8 @@ def _loss(torch: Any, logits: Any, target: Any) -> Any:
 def export_onnx(
     net: Any, path: str | Path, contract: ModelContract, sample: np.ndarray | None = None
 ) -> Path:
-    """Export ``net`` (logits) as an ONNX probability model with ``contract`` in its metadata; check that
+    """Export ``net`` (4 raw channels) as an ONNX probability model with centre/offset grouping and
+    ``contract`` in its metadata; check that
     onnxruntime agrees with torch on ``sample`` before the file replaces ``path``."""
     import warnings
 
@@ -391,24 +471,26 @@ def export_onnx(
 
     torch = _import_torch()
 
-    class WithSigmoid(torch.nn.Module):  # type: ignore[name-defined]
+    class Heads(torch.nn.Module):  # type: ignore[name-defined]
         def __init__(self, inner: Any) -> None:
             super().__init__()
             self.inner = inner
 
         def forward(self, x: Any) -> Any:
-            return torch.sigmoid(self.inner(x))
+            y = self.inner(x)
+            return torch.sigmoid(y[:, 0:1]), y[:, 1:2].clamp(0, 1), y[:, 2:4] * OFFSET_SCALE
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".part")
-    wrapped = WithSigmoid(net).eval()
+    wrapped = Heads(net).eval()
     dummy = torch.zeros(1, 3, contract.height, contract.width)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         torch.onnx.export(
             wrapped, (dummy,), str(tmp), dynamo=False, opset_version=17, input_names=["image"],
-            output_names=["prob"], dynamic_axes={"image": {0: "n"}, "prob": {0: "n"}}, do_constant_folding=True,
+            output_names=["prob", "center", "offset"], do_constant_folding=True,
+            dynamic_axes={"image": {0: "n"}, "prob": {0: "n"}, "center": {0: "n"}, "offset": {0: "n"}},
         )  # fmt: skip
     model = onnx.load(str(tmp))
     del model.metadata_props[:]
@@ -418,10 +500,12 @@ def export_onnx(
     if sample is not None and len(sample):
         x = to_input(sample)
         with torch.no_grad():
-            want = wrapped(torch.from_numpy(x)).numpy()
+            want = [t.numpy() for t in wrapped(torch.from_numpy(x))]
         sess = ort.InferenceSession(str(tmp), providers=["CPUExecutionProvider"])
-        got = sess.run(None, {"image": x})[0]
-        err = float(np.abs(got - want).max())
+        got = sess.run(["prob", "center", "offset"], {"image": x})
+        err = max(
+            float(np.abs(g - w).max() / max(1.0, np.abs(w).max())) for g, w in zip(got, want, strict=True)
+        )
         if err > 1e-3:
             tmp.unlink()
             raise TrainError(f"onnxruntime disagrees with torch after export (max error {err:.2e})")

@@ -60,6 +60,39 @@ def red_probability_model(path: Path, props: dict[str, str] | None = None, *, si
     return _save(graph, path, props)
 
 
+def red_green_grouping_model(path: Path) -> Path:
+    """Probability from red (as above), centre heatmap = the green channel, offsets all zero: stock
+    pixels join the nearest green peak."""
+    x = helper.make_tensor_value_info("image", TensorProto.FLOAT, ["n", 3, H, W])
+    outs = [
+        helper.make_tensor_value_info("prob", TensorProto.FLOAT, ["n", 1, H, W]),
+        helper.make_tensor_value_info("center", TensorProto.FLOAT, ["n", 1, H, W]),
+        helper.make_tensor_value_info("offset", TensorProto.FLOAT, ["n", 2, H, W]),
+    ]
+    arr = {
+        "r0": [0], "r1": [1], "g1": [2], "o2": [2], "axes": [1],
+    }  # fmt: skip
+    inits = [numpy_helper.from_array(np.array(v, np.int64), k) for k, v in arr.items()]
+    inits += [
+        numpy_helper.from_array(np.array(0.5, np.float32), "half"),
+        numpy_helper.from_array(np.array(40.0, np.float32), "gain"),
+        numpy_helper.from_array(np.array(0.0, np.float32), "zero"),
+    ]
+    nodes = [
+        helper.make_node("Slice", ["image", "r0", "r1", "axes"], ["red"]),
+        helper.make_node("Sub", ["red", "half"], ["centred"]),
+        helper.make_node("Mul", ["centred", "gain"], ["logit"]),
+        helper.make_node("Sigmoid", ["logit"], ["prob"]),
+        helper.make_node("Slice", ["image", "r1", "g1", "axes"], ["center"]),
+        helper.make_node("Slice", ["image", "r0", "o2", "axes"], ["two"]),
+        helper.make_node("Mul", ["two", "zero"], ["offset"]),
+    ]
+    graph = helper.make_graph(nodes, "grouping", [x], outs, initializer=inits)
+    contract = probability_contract(center_output="center", offset_output="offset", center_threshold=0.5,
+                                    center_nms_px=3, name="red-green")  # fmt: skip
+    return _save(graph, path, contract.to_metadata())
+
+
 def channel_instances_model(path: Path, scores: tuple[float, float, float] = (0.9, 0.3, 0.7)) -> Path:
     """Instance model: each input channel (R, G, B) is one instance mask; fixed scores per channel."""
     x = helper.make_tensor_value_info("image", TensorProto.FLOAT, [1, 3, H, W])

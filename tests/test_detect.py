@@ -20,6 +20,7 @@ from tests.detect_models import (
     channel_instances_model,
     probability_contract,
     red_blobs,
+    red_green_grouping_model,
     red_probability_model,
 )
 
@@ -128,7 +129,8 @@ def test_probability_path_gives_full_size_mask_and_instances(tmp_path: Path) -> 
         bx, by, bw, bh = inst.bbox
         assert abs(bx - x) <= 8 and abs(by - y) <= 8 and abs(bw - w) <= 16 and abs(bh - h) <= 16
         assert inst.score > 0.9
-        assert (d.labels == inst.label).sum() == inst.area
+        assert d.labels is not None
+        assert abs((d.labels == inst.label).sum() - inst.area) < 0.1 * inst.area
 
 
 def test_reduced_decode_gives_the_same_masks_at_full_size(tmp_path: Path) -> None:
@@ -164,6 +166,32 @@ def test_small_components_are_dropped(tmp_path: Path) -> None:
     assert len(d.instances) == 1 and d.mask[71, 101] == 0
 
 
+def test_centre_grouping_splits_touching_stocks(tmp_path: Path) -> None:
+    det = Detector(red_green_grouping_model(tmp_path / "group.onnx"))
+    assert det.contract.grouping
+    full = (W * 8, H * 8)
+    img = red_blobs(*full, [(16, 16, 160, 96)])  # one red blob: two stocks side by side
+    img[40:48, 40:48, 1] = 255  # centre peaks (one grid pixel each) in the green channel
+    img[40:48, 136:144, 1] = 255
+    (d,) = det.detect([img])
+    assert len(d.instances) == 2 and d.labels is not None
+    left, right = sorted(d.instances, key=lambda i: i.centroid[0])
+    assert left.centroid[0] < 96 < right.centroid[0]
+    assert d.labels[60, 30] == left.label and d.labels[60, 160] == right.label
+    # the plain probability model sees one blob
+    (one,) = Detector(red_probability_model(tmp_path / "red.onnx")).detect([img])
+    assert len(one.instances) == 1
+
+
+def test_grouping_contract_is_checked(tmp_path: Path) -> None:
+    props = probability_contract(center_output="center", offset_output="offset").to_metadata()
+    with pytest.raises(ModelContractError, match="centre output 'center' not in the graph"):
+        load_contract(red_probability_model(tmp_path / "g.onnx", props))
+    del props["vinemap.offset_output"]
+    with pytest.raises(ModelContractError, match="come together"):
+        ModelContract.from_metadata(props)
+
+
 # -- the instance path --------------------------------------------------------------------------------
 
 
@@ -181,7 +209,8 @@ def test_instance_path_keeps_scored_masks(tmp_path: Path) -> None:
     assert r.label == 1 and b.label == 2
     assert abs(r.area - 32 * 32) < 200 and abs(b.area - 40 * 50) < 300
     assert d.mask[70, 80] == 0  # the dropped G instance is not stock
-    assert d.mask[30, 20] == 255 and (d.labels[30, 20], d.labels[40, 100]) == (1, 2)
+    assert d.labels is not None and d.mask[30, 20] == 255
+    assert (d.labels[30, 20], d.labels[40, 100]) == (1, 2)
     with pytest.raises(detect.DetectError, match="instance model"):
         det.probabilities([img])
 

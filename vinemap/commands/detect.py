@@ -152,16 +152,29 @@ def train_cmd(data: tuple[Path, ...], out: Path, val: tuple[Path, ...], size: st
 @click.argument("out", type=click.Path(file_okay=False, path_type=Path))
 @click.option("--seeds", default="1-6", show_default=True, help="World seeds, e.g. '1-6' or '1,3,9'.")
 @click.option("--size", default="640x480", show_default=True, help="Render size WxH.")
-@click.option("--spacing", type=float, default=0.7, show_default=True, help="Metres between captures.")
+@click.option("--varied", type=int, default=0, show_default=True,
+              help="Frames per seed with random camera, light and canopy (0: sim.acquire passes instead).")  # fmt: skip
+@click.option(
+    "--spacing", type=float, default=0.7, show_default=True, help="Metres between captures (passes)."
+)
 @click.option("--kind", default="reference", show_default=True, help="Pass kind (sim.acquire).")
-def synth_cmd(out: Path, seeds: str, size: str, spacing: float, kind: str) -> None:
-    """Render labelled synthetic-vineyard passes (one per seed) for training or evaluation."""
-    from vinemap.detect_data import parse_seeds, render_passes
+def synth_cmd(out: Path, seeds: str, size: str, varied: int, spacing: float, kind: str) -> None:
+    """Render labelled synthetic-vineyard images (images/, masks/, ids/), one folder per seed under OUT:
+    sim.acquire passes (evaluation) or randomised frames (--varied N, training)."""
+    from vinemap.detect_data import parse_seeds, render_passes, render_varied
 
     try:
         w, h = (int(v) for v in size.lower().split("x"))
+        seed_list = parse_seeds(seeds)
     except ValueError as err:
-        raise click.BadParameter("expected WxH, e.g. 640x480", param_hint="--size") from err
-    for path in render_passes(out, parse_seeds(seeds), width=w, height=h, spacing_m=spacing, kind=kind,
-                              log=click.echo):  # fmt: skip
+        raise click.BadParameter(str(err)) from err
+    if varied > 0:
+        for seed in seed_list:
+            click.echo(
+                str(render_varied(out / f"seed_{seed}", seed, varied, width=w, height=h, log=click.echo))
+            )
+        return
+    for path in render_passes(
+        out, seed_list, width=w, height=h, spacing_m=spacing, kind=kind, log=click.echo
+    ):
         click.echo(str(path))
