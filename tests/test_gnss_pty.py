@@ -210,3 +210,24 @@ def test_spy_url_logs_the_traffic(tmp_path: Path) -> None:
     with sim, GnssReceiver(f"spy://{sim.port}?file={spy_log}", on_fix=on_fix):
         assert done.wait(5.0)
     assert "GGA" in spy_log.read_text()
+
+
+def test_log_command_until_its_duration(tmp_path: Path) -> None:
+    import json
+
+    from click.testing import CliRunner
+
+    from vinemap.cli import main
+
+    db = tmp_path / "log.sqlite"
+    result = CliRunner().invoke(
+        main, ["gnss", "log", "--port", "sim://gnss?rate=20&errors=metric", "--db", str(db), "--duration", "1",
+               "--baudrate", "9600"],
+    )  # fmt: skip
+    assert result.exit_code == 0, result.output
+    out = json.loads(result.stdout.splitlines()[-1])
+    conn = connect(db, readonly=True)
+    rows = fixes(conn, out["session"])
+    assert len(rows) == out["summary"]["fixes"] >= 10
+    assert stats(conn, out["session"])["parsed"] == out["summary"]["parsed"]
+    assert "connected" in result.stderr
