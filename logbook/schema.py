@@ -29,12 +29,12 @@ def migration(name: str) -> Callable[[Migration], Migration]:
 def applied(db: sqlite_utils.Database) -> list[str]:
     if "_migrations" not in db.table_names():
         return []
-    return [row["name"] for row in db["_migrations"].rows_where(order_by="id")]
+    return [row["name"] for row in db.table("_migrations").rows_where(order_by="id")]
 
 
 def migrate(db: sqlite_utils.Database) -> list[str]:
     """Apply pending migrations in one transaction each; return the names applied now."""
-    db["_migrations"].create(
+    db.table("_migrations").create(
         {"id": int, "name": str, "applied_at": str}, pk="id", not_null={"name"}, if_not_exists=True
     )
     done = set(applied(db))
@@ -44,14 +44,14 @@ def migrate(db: sqlite_utils.Database) -> list[str]:
             continue
         with db.conn:
             fn(db)
-            db["_migrations"].insert({"name": name, "applied_at": dt.datetime.now(dt.UTC).isoformat()})
+            db.table("_migrations").insert({"name": name, "applied_at": dt.datetime.now(dt.UTC).isoformat()})
         new.append(name)
     return new
 
 
 @migration("0001_initial")
 def _initial(db: sqlite_utils.Database) -> None:
-    db["acquisitions"].create(
+    db.table("acquisitions").create(
         {
             "id": int,
             "uuid": str,
@@ -72,10 +72,10 @@ def _initial(db: sqlite_utils.Database) -> None:
         pk="id",
         not_null={"uuid", "role", "state", "started_at"},
     )
-    db["acquisitions"].create_index(["uuid"], unique=True)
-    db["acquisitions"].create_index(["row"])
+    db.table("acquisitions").create_index(["uuid"], unique=True)
+    db.table("acquisitions").create_index(["row"])
 
-    db["captures"].create(
+    db.table("captures").create(
         {
             "id": int,
             "acquisition_id": int,
@@ -103,9 +103,9 @@ def _initial(db: sqlite_utils.Database) -> None:
         foreign_keys=[("acquisition_id", "acquisitions", "id")],
         not_null={"acquisition_id", "seq", "trigger_wall", "trigger_mono"},
     )
-    db["captures"].create_index(["acquisition_id", "seq"], unique=True)
+    db.table("captures").create_index(["acquisition_id", "seq"], unique=True)
 
-    db["images"].create(
+    db.table("images").create(
         {
             "id": int,
             "capture_id": int,
@@ -124,10 +124,10 @@ def _initial(db: sqlite_utils.Database) -> None:
         foreign_keys=[("capture_id", "captures", "id"), ("acquisition_id", "acquisitions", "id")],
         not_null={"capture_id", "acquisition_id", "band", "name"},
     )
-    db["images"].create_index(["acquisition_id", "downloaded"])
-    db["images"].create_index(["capture_id", "band"], unique=True)
+    db.table("images").create_index(["acquisition_id", "downloaded"])
+    db.table("images").create_index(["capture_id", "band"], unique=True)
 
-    db["gnss_fixes"].create(
+    db.table("gnss_fixes").create(
         {
             "id": int,
             "session": str,  # one id per opening of the receiver by a process
@@ -150,15 +150,15 @@ def _initial(db: sqlite_utils.Database) -> None:
         },
         pk="id",
     )
-    db["gnss_fixes"].create_index(["recv_mono"])
-    db["gnss_fixes"].create_index(["acquisition_id"])
+    db.table("gnss_fixes").create_index(["recv_mono"])
+    db.table("gnss_fixes").create_index(["acquisition_id"])
 
-    db["gnss_stats"].create(
+    db.table("gnss_stats").create(
         {"session": str, "kind": str, "count": int, "updated_at": str},
         pk=("session", "kind"),
     )
 
-    db["events"].create(
+    db.table("events").create(
         {
             "id": int,
             "at_wall": str,
@@ -171,10 +171,10 @@ def _initial(db: sqlite_utils.Database) -> None:
         },
         pk="id",
     )
-    db["events"].create_index(["source", "kind"])
-    db["events"].create_index(["acquisition_id"])
+    db.table("events").create_index(["source", "kind"])
+    db.table("events").create_index(["acquisition_id"])
 
-    db["rows"].create(
+    db.table("rows").create(
         {
             "name": str,
             "reference_acquisition_id": int,
@@ -186,7 +186,7 @@ def _initial(db: sqlite_utils.Database) -> None:
         pk="name",
     )
 
-    db["jobs"].create(
+    db.table("jobs").create(
         {
             "id": int,
             "acquisition_id": int,
@@ -207,9 +207,9 @@ def _initial(db: sqlite_utils.Database) -> None:
         foreign_keys=[("acquisition_id", "acquisitions", "id")],
         not_null={"acquisition_id", "state", "created_at"},
     )
-    db["jobs"].create_index(["state"])
+    db.table("jobs").create_index(["state"])
 
-    db["job_stages"].create(
+    db.table("job_stages").create(
         {
             "job_id": int,
             "stage": str,
@@ -224,7 +224,7 @@ def _initial(db: sqlite_utils.Database) -> None:
         foreign_keys=[("job_id", "jobs", "id")],
     )
 
-    db["stocks"].create(
+    db.table("stocks").create(
         {
             "id": int,  # persistent stock id, never reused
             "row": str,
@@ -241,9 +241,9 @@ def _initial(db: sqlite_utils.Database) -> None:
         },
         pk="id",
     )
-    db["stocks"].create_index(["row", "ordinal"])
+    db.table("stocks").create_index(["row", "ordinal"])
 
-    db["stock_observations"].create(
+    db.table("stock_observations").create(
         {
             "id": int,
             "acquisition_id": int,
@@ -265,5 +265,5 @@ def _initial(db: sqlite_utils.Database) -> None:
         pk="id",
         foreign_keys=[("acquisition_id", "acquisitions", "id")],
     )
-    db["stock_observations"].create_index(["stock_id"])
-    db["stock_observations"].create_index(["acquisition_id"])
+    db.table("stock_observations").create_index(["stock_id"])
+    db.table("stock_observations").create_index(["acquisition_id"])
