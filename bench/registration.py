@@ -85,10 +85,14 @@ from processing.register import register
 t1 = time.perf_counter()
 ref, tgt = read_ply(sys.argv[1]), read_ply(sys.argv[2])
 t2 = time.perf_counter()
-result = register(ref.points, ref.stock_id, tgt.points, tgt.stock_id, method="global")
-t3 = time.perf_counter()
+runs = []
+for _ in range(3):  # the first run also pays first-call costs (lazy imports, allocator)
+    t = time.perf_counter()
+    result = register(ref.points, ref.stock_id, tgt.points, tgt.stock_id, method="global")
+    runs.append(round(time.perf_counter() - t, 3))
 print(json.dumps({"points": [len(ref.points), len(tgt.points)], "stocks": [len(result["reference"]), len(result["target"])],
-                  "register_s": round(t3 - t2, 3), "import_s": round(t1 - t0, 3), "read_ply_s": round(t2 - t1, 3),
+                  "register_first_s": runs[0], "register_median_s": sorted(runs)[1], "import_s": round(t1 - t0, 3),
+                  "read_ply_s": round(t2 - t1, 3),
                   "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)}))
 """
 

@@ -35,6 +35,7 @@ from processing.register_field import DeformationField
 from processing.register_icp import IcpResult, refine
 from processing.register_stocks import (
     RegistrationError,
+    RowFrame,
     Side,
     Stock,
     build_side,
@@ -115,12 +116,19 @@ def register_stocks(
 
 
 def _sides(reference: list[Stock], target: list[Stock]) -> tuple[Side, Side]:
-    """Both passes in row frames sharing one local origin (the reference's middle)."""
+    """Both passes in row frames: x along each one's own row axis, from one local origin.
+
+    The target is turned about its own middle, so that a displacement between the frames is the GNSS
+    error there (what ``AssignParams`` bounds), not that error plus the yaw times the distance to the origin.
+    """
     rc = np.array([s.centroid for s in reference]).reshape(-1, 3)
     tc = np.array([s.centroid for s in target]).reshape(-1, 3)
     origin = rc.mean(axis=0) if len(rc) else (tc.mean(axis=0) if len(tc) else np.zeros(3))
     fr = row_frame(origin, rc if len(rc) >= 2 else tc)
     ft = row_frame(origin, tc, like=fr.rotation[0, :2])
+    if len(tc):  # p_row = R_t (p - c) + R_r (c - origin) = R_t (p - o')
+        c = tc.mean(axis=0)
+        ft = RowFrame(c - ft.rotation.T @ fr.rotation @ (c - origin), ft.rotation)
     return build_side(reference, fr), build_side(target, ft)
 
 

@@ -15,6 +15,7 @@ from processing.register_assign import Element
 from processing.register_stocks import Side
 
 WINDOW_M = 1.2  # neighbours within this distance along the row join the first alignment
+MAX_SOURCE = 500  # points of a target stock in its final ICP
 
 
 @dataclass(frozen=True)
@@ -74,5 +75,6 @@ def refine(tgt: Side, ref: Side, e: Element, *, final_dist: float = 0.015) -> Ic
     dst_win = window(ref, e.references, fine=False)
     coarse = icp(src_win, dst_win, init, 0.08, 15)
     src = np.concatenate([tgt.fine[k] for k in e.targets])
-    dst = window(ref, e.references, fine=True)
+    src = src[:: max(1, len(src) // MAX_SOURCE)]  # the reference side keeps its density
+    dst = np.concatenate([ref.fine[k] for k in e.references])
     return icp(src, dst, coarse.transform, final_dist, 20)

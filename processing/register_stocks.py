@@ -170,6 +170,12 @@ def build_side(
     fine = voxel_downsample(local, fine_m)
     coarse = voxel_downsample(fine, coarse_m)
     anchor = np.array([foot(p) for p in coarse]).reshape(-1, 3)
+    lev = levelling(coarse, anchor)
+    if not np.allclose(lev, np.eye(3)):
+        fine = [p @ lev.T for p in fine]
+        coarse = [p @ lev.T for p in coarse]
+        anchor = np.array([foot(p) for p in coarse]).reshape(-1, 3)
+        frame = RowFrame(frame.origin, lev @ frame.rotation)
     desc = np.array([descriptor(p, a) for p, a in zip(coarse, anchor, strict=True)]).reshape(len(stocks), DIM)
     pairs = [np.concatenate([coarse[k], coarse[k + 1]]) for k in range(len(stocks) - 1)]
     pair_anchor = np.array([foot(p) for p in pairs]).reshape(-1, 3)
@@ -177,6 +183,29 @@ def build_side(
         len(pairs), DIM
     )
     return Side(stocks, frame, fine, coarse, anchor, desc, pair_anchor, pair_desc)
+
+
+def levelling(coarse: list[np.ndarray], anchor: np.ndarray) -> np.ndarray:
+    """Rotation making the row of trunk feet horizontal along the row and the trunks upright across it.
+
+    Both passes see the same ground and the same trunks, so levelling each one this way removes the pitch
+    and roll that georeferencing left between them (the feet are collinear: roll shows only in the trunks).
+    """
+    pitch = roll = 0.0
+    if len(anchor) >= 3 and np.ptp(anchor[:, 0]) > 2.0:
+        pitch = float(np.arctan(np.polyfit(anchor[:, 0], anchor[:, 2], 1)[0]))
+    leans = []
+    for p, a in zip(coarse, anchor, strict=True):
+        band = p[(p[:, 2] > a[2] + 0.1) & (p[:, 2] < a[2] + 0.45)]
+        if len(band) >= 5:
+            mid = band.mean(axis=0) - a
+            leans.append(mid[1] / mid[2])
+    if len(leans) >= 3:
+        roll = float(np.arctan(np.median(leans)))
+    cp, sp, cr, sr = np.cos(pitch), np.sin(pitch), np.cos(roll), np.sin(roll)
+    ry = np.array([[cp, 0.0, sp], [0.0, 1.0, 0.0], [-sp, 0.0, cp]])  # (1, 0, tan pitch) -> along x
+    rx = np.array([[1.0, 0.0, 0.0], [0.0, cr, -sr], [0.0, sr, cr]])  # (0, tan roll, 1) -> up
+    return rx @ ry
 
 
 def voxel_downsample(clouds: list[np.ndarray], voxel_m: float) -> list[np.ndarray]:

@@ -232,3 +232,20 @@ def test_paper_method_works_only_when_the_passes_line_up() -> None:
     wrong = sum(t["match"] != next(iter(truth.reference_ids[t["id"]]), None) for t in result["target"])
     assert wrong > len(result["target"]) // 2
     assert register(ref.points, ref.stock_id, tgt.points, tgt.stock_id)["target"][0]["match"] is not None
+
+
+def test_a_split_stock_is_reported_as_two_fragments() -> None:
+    ref, tgt, truth = make_pair(
+        5, 20, drift=Drift(along_m=4, across_m=1), points_per_stock=600, dead_frac=0, new_frac=0,
+        merged_pair=False, start_shift=(0, 0), end_shift=(0, 0),
+    )  # fmt: skip
+    ids = tgt.stock_id.copy()
+    victim = int(ids[len(ids) // 2])
+    sel = ids == victim
+    ids[sel] = np.where(tgt.points[sel, 2] > np.percentile(tgt.points[sel, 2], 60), 9999, victim)  # top apart
+    result = register(ref.points, ref.stock_id, tgt.points, ids)
+    parts = [t for t in result["target"] if t["id"] in (victim, 9999)]
+    assert [t["status"] for t in parts] == ["fragment", "fragment"]
+    assert {t["match"] for t in parts} == set(truth.reference_ids[victim])
+    assert result["unmatched_reference"] == []
+    assert all(t["status"] == "matched" for t in result["target"] if t["id"] not in (victim, 9999))
