@@ -96,16 +96,30 @@ def create_app(
     # outermost last: metrics see every answer, the body limit runs before any route
     app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_body_bytes)
     app.add_middleware(SecurityHeadersMiddleware)
-    templates = RouteTemplates(lambda: app.openapi()["paths"], extra=("/", "/driver", "/office", "/static/{name}"))
+    templates = RouteTemplates(lambda: app.openapi()["paths"], extra=("/", "/driver", "/office", "/static/{name}", "/openapi.json"))
     app.add_middleware(MetricsMiddleware, metrics=app.state.metrics, templates=templates)
     return app
 
 
 def _schema(app: FastAPI) -> dict[str, Any]:
     schema = app.openapi()
+    for ops in schema["paths"].values():
+        for op in ops.values():
+            for code, response in op["responses"].items():
+                _errors_as_json(code, response)
     # Every route but health needs the bearer token; say so once, globally.
     schema.setdefault("security", [{"HTTPBearer": []}])
     health_op = schema["paths"].get(f"{API_PREFIX}/health", {}).get("get")
     if health_op is not None:
         health_op["security"] = []
     return schema
+
+
+def _errors_as_json(status: str, response: dict[str, Any]) -> None:
+    """Errors are JSON on every route; FastAPI files them under the route's own media type (text/csv...)."""
+    if status.startswith("2"):
+        return
+    content = response.get("content", {})
+    error = next((body for body in content.values() if body.get("schema", {}).get("$ref", "").endswith("/ErrorResponse")), None)
+    if error is not None:
+        response["content"] = {"application/json": error}

@@ -89,6 +89,7 @@ def error_response(
 ERROR_RESPONSES: dict[int | str, dict[str, Any]] = {
     status: {"model": ErrorResponse, "description": description}
     for status, description in (
+        (400, "Malformed request (undecodable body, bad Content-Length)."),
         (401, "Missing or unknown bearer token."),
         (403, "The token's role may not do this."),
         (404, "No such resource."),

@@ -454,3 +454,20 @@ def _matrix4(value: Any) -> list[list[float]] | None:
     ):
         return [[float(v) for v in r] for r in value]
     return None
+
+
+# -- pages (concrete classes: named and documented in the schema) ----------------------------------------
+class AcquisitionPage(Page[Acquisition]):
+    """A page of acquisitions."""
+
+
+class CapturePage(Page[Capture]):
+    """A page of captures."""
+
+
+class ImagePage(Page[Image]):
+    """A page of image files."""
+
+
+class JobPage(Page[Job]):
+    """A page of jobs."""

@@ -441,7 +441,7 @@ def test_pages_are_served_with_no_external_assets(client: TestClient) -> None:
         r = client.get(url)
         assert r.status_code == 200, url
         assert "default-src 'self'" in r.headers["content-security-policy"]
-        text = r.text.lower()
+        text = r.text.lower().replace('xmlns="http://www.w3.org/2000/svg"', "")  # a namespace, not a load
         assert "http://" not in text and "https://" not in text and "//cdn" not in text, url
     assert client.get("/", follow_redirects=False).headers["location"] == "/driver"
     assert_error(client.get("/static/nothing.js"), 404)

@@ -13,7 +13,7 @@ from logbook import api_queries as q
 from server.auth import CanControl, CanRead, IsAdmin
 from server.context import Ctx, Reader, control_error
 from server.errors import ERROR_RESPONSES, ApiError, ErrorResponse
-from server.models import Acquisition, ControlReply, Page, PromoteResult, StartRequest
+from server.models import Acquisition, AcquisitionPage, ControlReply, PromoteResult, StartRequest
 from server.routers.common import Limit, Offset, Since, Until, id_path, not_found, now_text, utc_text
 
 logger = logging.getLogger(__name__)
@@ -25,7 +25,7 @@ _DAEMON_ERRORS: dict[int | str, dict[str, Any]] = {
 }
 
 
-@router.get("", response_model=Page[Acquisition], summary="List acquisitions, newest first")
+@router.get("", response_model=AcquisitionPage, summary="List acquisitions, newest first")
 def list_acquisitions(
     _: CanRead,
     conn: Reader,
@@ -36,10 +36,10 @@ def list_acquisitions(
     until: Until = None,
     limit: Limit = 100,
     offset: Offset = 0,
-) -> Page[Acquisition]:
+) -> AcquisitionPage:
     f = q.AcquisitionFilter(row=row, role=role, state=state, since=utc_text(since), until=utc_text(until))
     items, total = q.list_acquisitions(conn, f, limit=limit, offset=offset)
-    return Page[Acquisition](
+    return AcquisitionPage(
         items=[Acquisition.from_record(r) for r in items], total=total, limit=limit, offset=offset
     )
 

@@ -10,18 +10,18 @@ from logbook import api_queries as q
 from server.auth import CanRead
 from server.context import Reader
 from server.errors import ERROR_RESPONSES
-from server.models import Capture, CaptureDetail, Image, Page
+from server.models import Capture, CaptureDetail, CapturePage, Image
 from server.routers.common import AcquisitionFilterId, Limit, Offset, id_path, not_found
 
 router = APIRouter(prefix="/captures", tags=["captures"], responses=ERROR_RESPONSES)
 
 
-@router.get("", response_model=Page[Capture], summary="List captures in acquisition and sequence order")
+@router.get("", response_model=CapturePage, summary="List captures in acquisition and sequence order")
 def list_captures(
     _: CanRead, conn: Reader, acquisition_id: AcquisitionFilterId = None, limit: Limit = 100, offset: Offset = 0
-) -> Page[Capture]:
+) -> CapturePage:
     items, total = q.list_captures(conn, acquisition_id, limit=limit, offset=offset)
-    return Page[Capture](items=[Capture.from_record(r) for r in items], total=total, limit=limit, offset=offset)
+    return CapturePage(items=[Capture.from_record(r) for r in items], total=total, limit=limit, offset=offset)
 
 
 @router.get("/{capture_id}", response_model=CaptureDetail, summary="One capture and its images")

@@ -17,7 +17,7 @@ from server.auth import CanRead
 from server.context import Ctx, Reader
 from server.errors import ERROR_RESPONSES, ApiError, ErrorResponse
 from server.files import DataFileResponse, ThumbnailError, parse_range, thumbnail
-from server.models import Image, Page
+from server.models import Image, ImagePage
 from server.routers.common import MAX_ID, AcquisitionFilterId, Limit, Offset, id_path, not_found
 
 logger = logging.getLogger(__name__)
@@ -39,7 +39,7 @@ _THUMB_RESPONSES: dict[int | str, dict[str, Any]] = {
 }
 
 
-@router.get("", response_model=Page[Image], summary="List image files")
+@router.get("", response_model=ImagePage, summary="List image files")
 def list_images(
     _: CanRead,
     conn: Reader,
@@ -48,11 +48,11 @@ def list_images(
     band: Annotated[Band | None, Query(description="Only this band.")] = None,
     limit: Limit = 100,
     offset: Offset = 0,
-) -> Page[Image]:
+) -> ImagePage:
     items, total = q.list_images(
         conn, acquisition_id=acquisition_id, capture_id=capture_id, band=band, limit=limit, offset=offset
     )
-    return Page[Image](items=[Image.from_record(r) for r in items], total=total, limit=limit, offset=offset)
+    return ImagePage(items=[Image.from_record(r) for r in items], total=total, limit=limit, offset=offset)
 
 
 @router.get("/{image_id}", response_model=Image, summary="One image's metadata")

@@ -10,13 +10,13 @@ from logbook import api_queries as q
 from server.auth import CanRead
 from server.context import Reader
 from server.errors import ERROR_RESPONSES
-from server.models import Job, JobStage, Page
+from server.models import Job, JobPage, JobStage
 from server.routers.common import AcquisitionFilterId, Limit, Offset, id_path, not_found
 
 router = APIRouter(prefix="/jobs", tags=["jobs"], responses=ERROR_RESPONSES)
 
 
-@router.get("", response_model=Page[Job], summary="List jobs, newest first")
+@router.get("", response_model=JobPage, summary="List jobs, newest first")
 def list_jobs(
     _: CanRead,
     conn: Reader,
@@ -26,11 +26,11 @@ def list_jobs(
     ] = None,
     limit: Limit = 100,
     offset: Offset = 0,
-) -> Page[Job]:
+) -> JobPage:
     items, total = q.list_jobs(conn, acquisition_id=acquisition_id, state=state, limit=limit, offset=offset)
     stages = q.job_stages(conn, [r["id"] for r in items])
     jobs = [Job(**r, stages=[JobStage(**s) for s in stages.get(r["id"], [])]) for r in items]
-    return Page[Job](items=jobs, total=total, limit=limit, offset=offset)
+    return JobPage(items=jobs, total=total, limit=limit, offset=offset)
 
 
 @router.get("/{job_id}", response_model=Job, summary="One job and its stages")

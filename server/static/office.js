@@ -267,7 +267,8 @@
 
   $("map").addEventListener("click", (ev) => pick(ev));
   $("colour-by").addEventListener("change", draw);
-  window.addEventListener("resize", draw);
+  // redraw whenever the canvas changes size (window, layout filling in), so stocks stay round and clickable
+  new ResizeObserver(() => draw()).observe($("map"));
   let polling = false;
   VM.setup(() => {
     refresh();
