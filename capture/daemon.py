@@ -178,37 +178,47 @@ def _sigma_h(f: Fix) -> float | None:
     return math.hypot(f.sigma_lat_m, f.sigma_lon_m)
 
 
-def fix_at(fixes: list[Fix], t_mono: float, max_extrapolation_s: float) -> FixAt:
-    """The position at host time ``t_mono`` from fixes in receive order (``device.gnss.interpolate``),
-    extrapolated from the last two fixes at their velocity when ``t_mono`` is past the newest."""
+def fix_at(fixes: list[Fix], t_mono: float, max_extrapolation_s: float, max_span_s: float = 1.0) -> FixAt:
+    """The position at host time ``t_mono`` from fixes in receive order.
+
+    Between two positioned fixes at most ``max_span_s`` apart: ``device.gnss.interpolate`` ("interpolated",
+    age = time to the nearer one). Past the newest: extrapolated from the last two at their velocity for up
+    to ``max_extrapolation_s`` ("extrapolated", age = time since the newest). When the receiver reported no
+    fix at that time: the last position with quality 0 ("lost"). Else the nearest fix ("nearest").
+    """
     pts = [f for f in fixes if f.has_position]
     if not pts:
         return FixAt(None, None, None, 0, None, None, None, "none")
+    before = [f for f in fixes if f.recv_mono <= t_mono]
     keys = [f.recv_mono for f in pts]
     i = bisect.bisect_left(keys, t_mono)
-    if 0 < i < len(pts):
-        f = interpolate(pts[i - 1 : i + 1], t_mono)
-        age = min(t_mono - keys[i - 1], keys[i] - t_mono)
-        return FixAt(f.lat, f.lon, f.alt, f.quality, age, _sigma_h(f), f.utc, "interpolated")
+    if before and not before[-1].has_position:
+        j = max(i - 1, 0)
+        f = pts[j]
+        return FixAt(f.lat, f.lon, f.alt, 0, abs(t_mono - keys[j]), _sigma_h(f), f.utc, "lost")
     if i < len(pts) and keys[i] == t_mono:
         f = pts[i]
         return FixAt(f.lat, f.lon, f.alt, f.quality, 0.0, _sigma_h(f), f.utc, "interpolated")
+    if 0 < i < len(pts) and keys[i] - keys[i - 1] <= max_span_s:
+        f = interpolate(pts[i - 1 : i + 1], t_mono)
+        age = min(t_mono - keys[i - 1], keys[i] - t_mono)
+        return FixAt(f.lat, f.lon, f.alt, f.quality, age, _sigma_h(f), f.utc, "interpolated")
     if i == 0:
         f = pts[0]
         return FixAt(f.lat, f.lon, f.alt, f.quality, keys[0] - t_mono, _sigma_h(f), f.utc, "nearest")
-    last = pts[-1]
+    last = pts[i - 1]
     age = t_mono - last.recv_mono
-    if len(pts) >= 2 and age <= max_extrapolation_s:
-        prev = pts[-2]
+    prev = pts[i - 2] if i >= 2 else None
+    if prev is not None and age <= max_extrapolation_s and 0 < last.recv_mono - prev.recv_mono <= max_span_s:
         span = last.recv_mono - prev.recv_mono
-        if span > 0 and last.lat is not None and prev.lat is not None and last.lon is not None and prev.lon is not None:
-            w = age / span
-            lat = last.lat + (last.lat - prev.lat) * w
-            lon = last.lon + (last.lon - prev.lon) * w
-            alt = last.alt + (last.alt - prev.alt) * w if last.alt is not None and prev.alt is not None else last.alt
-            when = last.time + dt.timedelta(seconds=age) if last.time is not None else None
-            utc = when.isoformat(timespec="milliseconds").replace("+00:00", "Z") if when else last.utc
-            return FixAt(lat, lon, alt, last.quality, age, _sigma_h(last), utc, "extrapolated")
+        assert last.lat is not None and last.lon is not None and prev.lat is not None and prev.lon is not None
+        w = age / span
+        lat = last.lat + (last.lat - prev.lat) * w
+        lon = last.lon + (last.lon - prev.lon) * w
+        alt = last.alt + (last.alt - prev.alt) * w if last.alt is not None and prev.alt is not None else last.alt
+        when = last.time + dt.timedelta(seconds=age) if last.time is not None else None
+        utc = when.isoformat(timespec="milliseconds").replace("+00:00", "Z") if when else last.utc
+        return FixAt(lat, lon, alt, last.quality, age, _sigma_h(last), utc, "extrapolated")
     return FixAt(last.lat, last.lon, last.alt, last.quality, age, _sigma_h(last), last.utc, "nearest")
 
 
@@ -263,6 +273,7 @@ class Daemon:
         self.latencies: deque[float] = deque(maxlen=100_000)  # trigger -> committed, seconds
         self.lateness: deque[float] = deque(maxlen=100_000)  # due -> trigger sent, seconds
         self.geotag_enabled = self.settings.geotag
+        self._max_span_s = 2 * self.settings.fix_timeout_s  # no interpolation across a fix loss
         self.fix_lost = False
         self._fixes: deque[Fix] = deque(maxlen=600)
         self._frame: LocalFrame | None = None
@@ -769,7 +780,7 @@ class Daemon:
                 fixes = list(self._fixes) if refine else []
             self._track.notify_all()
         for cid, t in refine:
-            f = fix_at(fixes, t, self.settings.max_extrapolation_s)
+            f = fix_at(fixes, t, self.settings.max_extrapolation_s, self._max_span_s)
             if f.method == "interpolated" and self.logbook is not None:
                 with contextlib.suppress(LogbookError):
                     self.logbook.update("captures", cid, {
@@ -963,7 +974,7 @@ class Daemon:
     def _commit_capture(self, acq: Acquisition, trig: Trigger, cap: Capture, readings: dict[str, Any],
                         t_mono: float, t_wall: str, fixes: list[Fix], distance: float) -> int:
         assert self.logbook is not None
-        f = fix_at(fixes, t_mono, self.settings.max_extrapolation_s)
+        f = fix_at(fixes, t_mono, self.settings.max_extrapolation_s, self._max_span_s)
         seq = acq.next_seq
         objects = list(zip(cap.handles, cap.objects, strict=False))
         camera_time = objects[0][1].capture_date if objects else None

@@ -3,7 +3,9 @@
 Rules, in order:
 - Distance: a capture every ``spacing_m`` metres travelled along the track. Between fixes (10 Hz at best,
   15 cm apart at 1.5 m/s) the distance is dead-reckoned from the last fix's speed, so the trigger falls at
-  the right place, not at the next fix after it.
+  the right place, not at the next fix after it. Trigger positions lie on a grid (start + k * spacing): a
+  trigger that fired late (a busy host, a slow capture) does not push the later ones, so the count over a
+  row stays right; one more than half a spacing late restarts the grid where it fired.
 - Standstill: below ``standstill_mps`` no distance accumulates (GNSS jitter at rest is not travel) and
   nothing fires.
 - Time fallback: while the fix is lost (no valid fix for ``fix_timeout_s``), a capture every
@@ -115,7 +117,7 @@ class TriggerPolicy:
         self._last: TrackPoint | None = None  # last valid point
         self._s = 0.0  # along-track metres at the last valid point
         self._v = 0.0  # speed at the last valid point
-        self._s_fired: float | None = None  # along-track metres at the last trigger (None before the first)
+        self._s_next: float | None = None  # along-track metres of the next distance trigger (None: at once)
         self._t_fired: float | None = None
         self._lost = False
         self._clamped_pending = False
@@ -170,7 +172,11 @@ class TriggerPolicy:
         if self._clamped_pending:
             self.counts.clamped += 1
             self._clamped_pending = False
-        self._s_fired = self.distance_at(at_mono)
+        s = self.distance_at(at_mono)
+        if reason == "distance" and self._s_next is not None and s - self._s_next < 0.5 * self.spacing_m:
+            self._s_next += self.spacing_m  # on the grid: a late trigger does not push every later one
+        else:
+            self._s_next = s + self.spacing_m  # first, time, manual, or over half a spacing late: restart here
         self._t_fired = at_mono
 
     # -- queries --------------------------------------------------------------------------------------
@@ -225,9 +231,9 @@ class TriggerPolicy:
         timeout_at = last.mono + self.fix_timeout_s + 1e-6
         if self._v < self.standstill_mps:
             return min(max(timeout_at, now), horizon)
-        if self._s_fired is None:
+        if self._s_next is None:
             return now
-        remaining = self._s_fired + self.spacing_m - self._s
+        remaining = self._s_next - self._s
         due = last.mono + max(remaining, 0.0) / self._v
         if due > last.mono + self.max_extrapolation_s:
             due = timeout_at  # out of dead-reckoning reach: wait for the next fix or the loss
@@ -247,8 +253,8 @@ class TriggerPolicy:
             self.counts.standstill_polls += 1
             return None
         s = self.distance_at(now)
-        if self._s_fired is None:
+        if self._s_next is None:
             return Trigger(now, "distance", s)  # first capture as soon as the vehicle moves
-        if s >= self._s_fired + self.spacing_m - _EPS:
+        if s >= self._s_next - _EPS:
             return Trigger(now, "distance", s)
         return None

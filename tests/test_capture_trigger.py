@@ -20,7 +20,7 @@ from capture.trigger import (
 
 
 def drive(policy: TriggerPolicy, position, t_end: float, *, rate_hz: float = 10.0, noise_m: float = 0.0,
-          lost=lambda t: False, seed: int = 1) -> list[tuple[float, Trigger]]:
+          lost=lambda t: False, seed: int = 1, lag_s: float = 0.0) -> list[tuple[float, Trigger]]:
     """Run the policy as the daemon does: wake at next_check or at the next fix, poll, fire at once."""
     rng = random.Random(seed)
     fired: list[tuple[float, Trigger]] = []
@@ -44,6 +44,7 @@ def drive(policy: TriggerPolicy, position, t_end: float, *, rate_hz: float = 10.
             now = wake
         trig = policy.poll(now)
         if trig is not None:
+            now += rng.uniform(0, lag_s)  # a busy host: the camera is triggered a little late
             policy.fired(now, trig)
             fired.append((now, trig))
     return fired
@@ -173,3 +174,25 @@ def test_never_spins_never_too_fast(speeds, lost_from, lost_for, rate, min_inter
     fired = drive(policy, pos, 20.0, rate_hz=rate, lost=lambda t: lost_from <= t < lost_from + lost_for)
     times = [t for t, _ in fired]
     assert all(b - a >= min_interval - 1e-6 for a, b in zip(times, times[1:], strict=False))
+
+
+def test_late_triggers_do_not_accumulate() -> None:
+    # up to 30 ms late at 5 m/s (15 cm): the count over 100 m stays exact, the mean spacing too
+    policy = TriggerPolicy(0.5, min_interval_s=0.05)
+    fired = drive(policy, straight(5.0), 20.0, rate_hz=40, lag_s=0.03)
+    xs = [5.0 * t for t, _ in fired]
+    assert len(fired) == 201
+    assert (xs[-1] - xs[0]) / (len(xs) - 1) == pytest.approx(0.5, abs=0.002)
+    # more than half a spacing late (a stall): the grid restarts there instead of firing twice at once
+    policy = TriggerPolicy(0.5, min_interval_s=0.0)
+    policy.update(TrackPoint(0.0, 0.0, 0.0, 1.0))
+    first = policy.poll(0.0)
+    assert first is not None
+    policy.fired(0.0, first)
+    policy.update(TrackPoint(0.1, 0.1, 0.0, 1.0))
+    policy.update(TrackPoint(0.8, 0.8, 0.0, 1.0))
+    late = policy.poll(0.8)
+    assert late is not None
+    policy.fired(0.8, late)  # 30 cm late
+    assert policy.poll(1.25) is None  # not 1.0: the grid restarted at 0.8 m
+    assert policy.poll(1.3) is not None

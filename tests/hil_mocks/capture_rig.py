@@ -15,13 +15,17 @@ import contextlib
 import datetime as dt
 import math
 import os
+import shutil
+import sqlite3
 import tempfile
 import threading
 import time
 import tty
-from collections.abc import Callable
+import uuid
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from capture.daemon import DaemonConfig
 from capture.settings import CaptureSettings
@@ -268,11 +272,16 @@ class NmeaFeeder:
                 os.write(fd, data)
 
 
+def _short_dir() -> Path:
+    """A directory whose socket paths stay under AF_UNIX's 107 bytes (pytest's tmp_path may not)."""
+    return Path(tempfile.mkdtemp(prefix="vm"))
+
+
 def config_for(tmp: Path, gnss_port: str, camera_url: str, *, scale: float = 4.0, spacing_m: float = 0.5,
                **capture: object) -> DaemonConfig:  # fmt: skip
     """Daemon settings for the rig: paths under ``tmp``, clock-bound settings divided by ``scale``."""
     base: dict[str, object] = {
-        "data_dir": tmp / "data", "socket": tmp / "capture.sock", "trigger_distance_m": spacing_m,
+        "data_dir": tmp / "data", "socket": _short_dir() / "capture.sock", "trigger_distance_m": spacing_m,
         "min_interval_s": 0.25 / scale, "fallback_interval_s": 1.0 / scale, "fix_timeout_s": max(0.5 / scale, 0.3),
         "max_extrapolation_s": 0.5 / scale, "standstill_mps": 0.15 * scale, "min_free_mb": 1.0,
         "camera_reconnect_min_s": 0.05, "camera_reconnect_max_s": 0.2, "ready_timeout_s": 5.0,
@@ -280,9 +289,11 @@ def config_for(tmp: Path, gnss_port: str, camera_url: str, *, scale: float = 4.0
     }  # fmt: skip
     base.update(capture)
     return DaemonConfig(
-        capture=CaptureSettings(**base),  # type: ignore[arg-type]
-        camera=CameraSettings(url=camera_url, timeout_s=2.0),
-        gnss=GnssSettings(port=gnss_port, reconnect_min_s=0.05, reconnect_max_s=0.2, silence_s=1.0),
+        capture=CaptureSettings.model_validate(base),
+        camera=CameraSettings.model_validate({"url": camera_url, "timeout_s": 2.0}),
+        gnss=GnssSettings.model_validate(
+            {"port": gnss_port, "reconnect_min_s": 0.05, "reconnect_max_s": 0.2, "silence_s": 1.0}
+        ),
         logbook_path=tmp / "logbook.sqlite",
     )
 
@@ -299,3 +310,75 @@ def wait_until(cond: Callable[[], object], timeout: float, what: str = "conditio
 def percentile(values: list[float], q: float) -> float:
     s = sorted(values)
     return s[min(len(s) - 1, max(0, math.ceil(q * len(s)) - 1))]
+
+
+@dataclass
+class Rig:
+    """A running daemon on the rig: the virtual camera ``vs``, the receiver ``feed``, the ``daemon``."""
+
+    vs: Any
+    feed: NmeaFeeder
+    daemon: Any
+    tmp: Path
+    row: Row
+
+    def db(self) -> sqlite3.Connection:
+        conn = sqlite3.connect(f"file:{self.tmp / 'logbook.sqlite'}?mode=ro", uri=True, timeout=30)
+        conn.row_factory = sqlite3.Row
+        return conn
+
+    def captures(self) -> list[sqlite3.Row]:
+        with contextlib.closing(self.db()) as db:
+            return db.execute("SELECT * FROM captures ORDER BY acquisition_id, seq").fetchall()
+
+    def images(self) -> list[sqlite3.Row]:
+        with contextlib.closing(self.db()) as db:
+            return db.execute("SELECT * FROM images ORDER BY id").fetchall()
+
+    def events(self, source: str | None = None, kind: str | None = None) -> list[sqlite3.Row]:
+        with contextlib.closing(self.db()) as db:
+            rows = db.execute("SELECT * FROM events ORDER BY id").fetchall()
+        return [r for r in rows if (source is None or r["source"] == source) and (kind is None or r["kind"] == kind)]
+
+    def drive(self, until_m: float | None = None, timeout: float = 120.0) -> None:
+        """Start the tractor and wait until it passed ``until_m`` (the row's end by default)."""
+        if self.feed.go_mono is None:
+            self.feed.go()
+        if until_m is None:
+            wait_until(self.feed.finished, timeout, "the end of the row")
+        else:
+            wait_until(lambda: self.feed.truth(time.monotonic()) >= until_m, timeout, f"{until_m} m")
+
+    def finish(self, timeout: float = 60.0) -> None:
+        """Stop and wait for the acquisition to close."""
+        from capture.daemon import State
+
+        self.daemon.stop_recording()
+        assert self.daemon.sm.wait_for({State.IDLE, State.ERROR}, timeout), self.daemon.status_line()
+
+
+@contextlib.contextmanager
+def rig(row: Row | None = None, *, camera: dict[str, Any] | None = None, errors: ErrorModel | None = None,
+        tmp: Path | None = None, open_camera: Any = None, **capture: Any) -> Iterator[Rig]:  # fmt: skip
+    """A virtual Sequoia (``camera`` kwargs), a receiver on a pty driving ``row``, and a started daemon."""
+    from capture.daemon import Daemon
+    from sim.sequoia import VirtualSequoia
+
+    row = row or Row()
+    own = tmp is None
+    base = Path(tempfile.mkdtemp(prefix="vmrig")) if tmp is None else tmp
+    name = f"rig-{uuid.uuid4().hex[:8]}"
+    vs = VirtualSequoia(**{"image_source": small_source, "name": name, **(camera or {})})
+    feed = NmeaFeeder(row, errors=errors).start()
+    daemon = None
+    try:
+        cfg = config_for(base, feed.port, f"sim://sequoia?id={name}", scale=row.scale, **capture)
+        daemon = Daemon(cfg, open_camera=open_camera).start()
+        wait_until(lambda: daemon.gnss_now() is not None, 10, "a first fix")
+        yield Rig(vs, feed, daemon, base, row)
+    finally:
+        if daemon is not None:
+            daemon.close()
+        feed.close()
+        if own:
+            shutil.rmtree(base, ignore_errors=True)

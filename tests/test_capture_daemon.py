@@ -1,0 +1,200 @@
+"""The capture daemon against the virtual Sequoia and a virtual receiver on a pty (time-scaled rows)."""
+
+from __future__ import annotations
+
+import datetime as dt
+import hashlib
+import json
+import os
+import sqlite3
+import time
+from pathlib import Path
+
+import pytest
+
+from capture.control import ControlClient, ControlError
+from capture.daemon import TRANSITIONS, CaptureError, State, StateMachine, TransitionError, band_of, fix_at
+from device.gnss import Fix
+from tests.hil_mocks.capture_rig import Row, percentile, rig, wait_until
+
+
+# -- pure parts ------------------------------------------------------------------------------------------
+def test_state_machine_allows_only_listed_transitions() -> None:
+    seen = []
+    sm = StateMachine(seen.append)
+    with pytest.raises(TransitionError):
+        sm.to(State.RECORDING)
+    for new in (State.STARTING, State.RECORDING, State.FINISHING, State.IDLE, State.STARTING, State.ERROR,
+                State.IDLE):  # fmt: skip
+        sm.to(new, f"to {new}")
+    assert [(t.old, t.new) for t in seen][:4] == [
+        (State.IDLE, State.STARTING), (State.STARTING, State.RECORDING),
+        (State.RECORDING, State.FINISHING), (State.FINISHING, State.IDLE),
+    ]  # fmt: skip
+    assert sm.state == State.IDLE and seen[-1].message == "to idle"
+    assert all(State.ERROR in TRANSITIONS[s] for s in (State.STARTING, State.RECORDING, State.FINISHING))
+    assert TRANSITIONS[State.IDLE] == {State.STARTING}
+
+
+def _fix(mono: float, lat: float | None, lon: float | None = 6.64, q: int = 4) -> Fix:
+    t = dt.datetime(2026, 5, 4, 10, 0, tzinfo=dt.UTC) + dt.timedelta(seconds=mono)
+    return Fix(
+        utc=t.isoformat(), time=t, lat=lat, lon=lon if lat is not None else None, alt=400.0 if lat else None,
+        quality=q if lat is not None else 0, sats=12, hdop=0.8, speed_mps=1.0, course_deg=0.0,
+        sigma_lat_m=0.01, sigma_lon_m=0.02, sigma_alt_m=0.03, recv_mono=mono, recv_wall=t.isoformat(),
+    )  # fmt: skip
+
+
+def test_fix_at_interpolates_extrapolates_and_knows_a_loss() -> None:
+    fixes = [_fix(10.0, 46.0), _fix(10.1, 46.0001), _fix(10.2, 46.0002)]
+    f = fix_at(fixes, 10.125, 0.5)
+    assert f.method == "interpolated" and f.lat == pytest.approx(46.000125) and f.age_s == pytest.approx(0.025)
+    assert f.quality == 4 and f.sigma_h_m == pytest.approx((0.01**2 + 0.02**2) ** 0.5)
+    f = fix_at(fixes, 10.25, 0.5)
+    assert f.method == "extrapolated" and f.lat == pytest.approx(46.00025) and f.age_s == pytest.approx(0.05)
+    assert fix_at(fixes, 11.0, 0.5).method == "nearest"
+    lost = [*fixes, _fix(10.3, None)]
+    f = fix_at(lost, 10.35, 0.5)
+    assert f.method == "lost" and f.quality == 0 and f.lat == pytest.approx(46.0002)
+    gap = [_fix(10.0, 46.0), _fix(14.0, 46.001)]  # no interpolation across a 4 s hole
+    assert fix_at(gap, 12.0, 0.5, max_span_s=1.0).method == "nearest"
+    assert fix_at([], 1.0, 0.5).method == "none"
+
+
+def test_band_of_file_names() -> None:
+    assert band_of("IMG_180101_120000_0001_RGB.JPG") == "RGB"
+    assert band_of("IMG_180101_120000_0001_nir.tif") == "NIR"
+
+
+def _sha(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
+def _check_files(r, images) -> None:
+    for im in images:
+        assert im["downloaded"] == 1, im["name"]
+        data = (r.daemon.data_dir / im["path"]).read_bytes()
+        assert len(data) == im["size"] and _sha(data) == im["sha256"] == _sha(r.vs.file_bytes(im["name"]))
+
+
+# -- the daemon on the rig -------------------------------------------------------------------------------
+def test_short_row_through_the_control_socket() -> None:
+    row = Row(length_m=15)
+    with rig(row) as r:
+        client = ControlClient(r.daemon.settings.socket)
+        assert client.status()["state"] == "idle"
+        reply = client.start(row="7")
+        assert reply["state"] == "recording" and reply["acquisition"]["role"] == "reference"
+        with pytest.raises(ControlError, match="cannot start"):
+            client.start(row="7")
+        r.drive()
+        stopped = client.stop()
+        assert stopped["state"] in ("finishing", "idle")
+        wait_until(lambda: client.status()["state"] == "idle", 30, "the acquisition to close")
+        st = client.status()
+        caps, images = r.captures(), r.images()
+        db = r.db()
+        acq = db.execute("SELECT * FROM acquisitions").fetchone()
+        job = db.execute("SELECT state FROM jobs WHERE acquisition_id=?", (acq["id"],)).fetchone()
+        db.close()
+        expected = 15 / 0.5 + 1
+        assert abs(len(caps) - expected) <= 1, str([(round(r.feed.truth(c["trigger_mono"]), 2), c["trigger_reason"]) for c in caps])
+        assert [c["seq"] for c in caps] == list(range(len(caps)))
+        assert all(c["objects"] == 5 and c["state"] == "downloaded" for c in caps)
+        assert len(images) == 5 * len(caps) and {im["band"] for im in images} == {"RGB", "GRE", "RED", "REG", "NIR"}
+        _check_files(r, images)
+        assert all(im["path"].startswith(acq["uuid"] + "/") for im in images)
+        assert acq["state"] == "closed" and acq["row"] == "7" and job["state"] == "queued"
+        c = caps[len(caps) // 2]
+        assert c["fix_quality"] == 4 and c["fix_age_s"] < 0.1 and c["transaction_id"] > 0
+        assert len(json.loads(c["sunshine"])) == 8 and c["status_mask"] is not None
+        assert len(json.loads(c["temperatures"])) >= 1 and len(json.loads(c["angles"])) == 3
+        assert c["trigger_wall"].endswith("Z") and c["camera_time"]
+        states = [json.loads(e["data"])["to"] for e in r.events("capture", "state")]
+        assert states == ["starting", "recording", "finishing", "idle"]
+        assert st["trigger"]["latency_p99_ms"] is not None and st["downloads"]["files"] == len(images)
+
+
+def test_start_refused_without_camera_then_error_acknowledged() -> None:
+    def no_camera():
+        from device.errors import DeviceNotFound
+
+        raise DeviceNotFound("no Sequoia on the bus")
+
+    with rig(Row(length_m=5), open_camera=no_camera, start_timeout_s=0.2) as r:
+        with pytest.raises(CaptureError, match="camera not connected.*no Sequoia"):
+            r.daemon.start_recording("1")
+        assert r.daemon.sm.state == State.ERROR and "camera not connected" in r.daemon.sm.message
+        r.daemon.stop_recording()
+        assert r.daemon.sm.state == State.IDLE
+        with pytest.raises(CaptureError, match="not recording"):
+            r.daemon.stop_recording()
+        with pytest.raises(CaptureError, match="role"):
+            r.daemon.start_recording("1", "sideways")
+
+
+def test_camera_unplugged_mid_row_reconnects_and_records_the_gap() -> None:
+    row = Row(length_m=40)
+    away_s = 5.0 / row.scale  # 5 s of the unscaled row
+    with rig(row) as r:
+        r.daemon.start_recording("3", "target")
+        r.drive(until_m=15)
+        before = len(r.captures())
+        r.vs.unplug()
+        t_unplug = time.monotonic()
+        wait_until(lambda: not r.daemon.link.connected, 5, "the daemon to notice")
+        time.sleep(away_s)  # the cable stays out this long: a duration, not a condition
+        r.vs.replug()
+        wait_until(lambda: r.daemon.link.connected, 10, "the camera to come back")
+        r.drive()
+        r.finish()
+        caps, images = r.captures(), r.images()
+        gaps = r.events("camera", "gap")
+        assert len(gaps) == 1, [e["message"] for e in r.events()]
+        gap = json.loads(gaps[0]["data"])
+        assert away_s * 0.9 <= gap["duration_s"] <= away_s + 2.0
+        # the row went on while the camera was away: about 5 s x 1.25 m/s / 0.5 m triggers were missed
+        assert gap["missed_triggers"] >= 5
+        after = [c for c in caps if c["trigger_mono"] > t_unplug + gap["duration_s"]]
+        assert before >= 20 and len(after) >= 20
+        assert r.daemon.acq is None and r.daemon.sm.state == State.IDLE
+        stop = json.loads(r.events("capture", "stop")[0]["data"])
+        assert stop["missed_triggers"] == gap["missed_triggers"]
+        # the camera keeps its files across the replug: every announced file came down, checksums right
+        _check_files(r, images)
+        truth = [r.feed.truth(c["trigger_mono"]) for c in caps]
+        hole = max(b - a for a, b in zip(truth, truth[1:], strict=False))
+        assert hole >= away_s * 1.0 * row.scale * 0.8  # the gap shows in the track, nothing invented
+
+
+def test_garbage_on_the_gnss_line_and_a_lost_fix(tmp_path: Path) -> None:
+    row = Row(length_m=30)
+    with rig(row, tmp=tmp_path) as r:
+        r.daemon.start_recording("5")
+        r.feed.go()
+        for _ in range(10):
+            r.feed.garbage(b"\x00\xff\xfe$GPGGA,12,garbage*7Z\r\n\x13\x37 noise $GNRMC,,V,,,,,,,,,,N*00\r\n")
+            time.sleep(0.05)  # spread over the row: the receiver's pace, not a condition
+        r.drive(until_m=10)
+        r.feed.lose_fix(2.0 / row.scale)  # 2 s of the unscaled row without a fix
+        r.drive(until_m=20)
+        for _ in range(5):
+            r.feed.garbage(b"$GNGGA,\xc3\x28,broken,line,without,checksum\r\n" + os.urandom(64))
+            time.sleep(0.02)
+        r.drive()
+        r.finish()
+        caps = r.captures()
+        reasons = [c["trigger_reason"] for c in caps]
+        assert reasons.count("time") >= 2 and reasons.count("distance") >= 40
+        lost_caps = [c for c in caps if c["trigger_reason"] == "time"]
+        assert all(c["fix_quality"] == 0 and c["fix_age_s"] > 0 for c in lost_caps)
+        assert [e["kind"] for e in r.events("gnss") if e["kind"] in ("fix_lost", "fix_back")] == ["fix_lost", "fix_back"]
+        counts = r.daemon.gnss.counts
+        assert counts["garbage"] + counts["checksum"] + counts["malformed"] + counts["truncated"] > 0
+        assert r.daemon.sm.state == State.IDLE and r.daemon.gnss.connected
+        stop = json.loads(r.events("capture", "stop")[0]["data"])
+        assert stop["trigger_counts"]["time"] == reasons.count("time") and stop["trigger_counts"]["fix_lost"] == 1
+    # the counts by kind reach the logbook (written every 5 s and at shutdown)
+    with sqlite3.connect(tmp_path / "logbook.sqlite") as db:
+        stats = dict(db.execute("SELECT kind, count FROM gnss_stats").fetchall())
+    assert stats["garbage"] == counts["garbage"] and stats["fixes"] > 100
