@@ -35,13 +35,21 @@ class AcquisitionFilter:
     until: str | None = None  # started_at < until
 
 
-def _records(rows: Sequence[sqlite3.Row]) -> list[Record]:
-    return [dict(r) for r in rows]
+def _query(conn: sqlite3.Connection, sql: str, params: Sequence[Any] = ()) -> list[Record]:
+    """Rows as dicts; built from plain tuples, several times faster than ``dict(sqlite3.Row)``."""
+    cur = conn.cursor()
+    cur.row_factory = None
+    try:
+        cur.execute(sql, params)
+        cols = [d[0] for d in cur.description]
+        return [dict(zip(cols, row, strict=True)) for row in cur.fetchall()]
+    finally:
+        cur.close()
 
 
 def _one(conn: sqlite3.Connection, sql: str, params: Sequence[Any] = ()) -> Record | None:
-    row = conn.execute(sql, params).fetchone()
-    return dict(row) if row is not None else None
+    rows = _query(conn, sql, params)
+    return rows[0] if rows else None
 
 
 def _count(conn: sqlite3.Connection, sql: str, params: Sequence[Any] = ()) -> int:
@@ -82,11 +90,12 @@ def list_acquisitions(
 ) -> tuple[list[Record], int]:
     where, params = _acquisition_where(f)
     total = _count(conn, f"SELECT COUNT(*) FROM acquisitions a{where}", params)
-    rows = conn.execute(
+    rows = _query(
+        conn,
         f"{_ACQUISITION_SELECT}{where} ORDER BY a.started_at DESC, a.id DESC LIMIT ? OFFSET ?",
         [*params, limit, offset],
-    ).fetchall()
-    return _records(rows), total
+    )
+    return rows, total
 
 
 def get_acquisition(conn: sqlite3.Connection, acquisition_id: int) -> Record | None:
@@ -96,7 +105,9 @@ def get_acquisition(conn: sqlite3.Connection, acquisition_id: int) -> Record | N
 def active_acquisition(conn: sqlite3.Connection) -> Record | None:
     """The newest acquisition still being recorded, if any."""
     marks = ", ".join("?" * len(ACTIVE_STATES))
-    return _one(conn, f"{_ACQUISITION_SELECT} WHERE a.state IN ({marks}) ORDER BY a.id DESC LIMIT 1", ACTIVE_STATES)
+    return _one(
+        conn, f"{_ACQUISITION_SELECT} WHERE a.state IN ({marks}) ORDER BY a.id DESC LIMIT 1", ACTIVE_STATES
+    )
 
 
 def promote_reference(conn: sqlite3.Connection, acquisition_id: int, at: str) -> int | None:
@@ -112,7 +123,9 @@ def promote_reference(conn: sqlite3.Connection, acquisition_id: int, at: str) ->
         raise PromoteError("conflict", f"acquisition {acquisition_id} has no row yet; assign one first")
     if acq["state"] != "closed":
         raise PromoteError("conflict", f"acquisition {acquisition_id} is {acq['state']}, not closed")
-    previous = conn.execute("SELECT reference_acquisition_id FROM rows WHERE name = ?", [acq["row"]]).fetchone()
+    previous = conn.execute(
+        "SELECT reference_acquisition_id FROM rows WHERE name = ?", [acq["row"]]
+    ).fetchone()
     conn.execute(
         "INSERT INTO rows (name, reference_acquisition_id, created_at) VALUES (?, ?, ?) "
         "ON CONFLICT (name) DO UPDATE SET reference_acquisition_id = excluded.reference_acquisition_id",
@@ -132,10 +145,12 @@ def list_captures(
 ) -> tuple[list[Record], int]:
     where, params = ("WHERE acquisition_id = ?", [acquisition_id]) if acquisition_id is not None else ("", [])
     total = _count(conn, f"SELECT COUNT(*) FROM captures {where}", params)
-    rows = conn.execute(
-        f"SELECT * FROM captures {where} ORDER BY acquisition_id, seq LIMIT ? OFFSET ?", [*params, limit, offset]
-    ).fetchall()
-    return _records(rows), total
+    rows = _query(
+        conn,
+        f"SELECT * FROM captures {where} ORDER BY acquisition_id, seq LIMIT ? OFFSET ?",
+        [*params, limit, offset],
+    )
+    return rows, total
 
 
 def get_capture(conn: sqlite3.Connection, capture_id: int) -> Record | None:
@@ -166,14 +181,16 @@ def list_images(
             params.append(value)
     where = (" WHERE " + " AND ".join(clauses)) if clauses else ""
     total = _count(conn, f"SELECT COUNT(*) FROM images{where}", params)
-    rows = conn.execute(
-        f"SELECT * FROM images{where} ORDER BY capture_id, band LIMIT ? OFFSET ?", [*params, limit, offset]
-    ).fetchall()
-    return _records(rows), total
+    rows = _query(
+        conn,
+        f"SELECT * FROM images{where} ORDER BY capture_id, band LIMIT ? OFFSET ?",
+        [*params, limit, offset],
+    )
+    return rows, total
 
 
 def images_of_capture(conn: sqlite3.Connection, capture_id: int) -> list[Record]:
-    return _records(conn.execute("SELECT * FROM images WHERE capture_id = ? ORDER BY band", [capture_id]).fetchall())
+    return _query(conn, "SELECT * FROM images WHERE capture_id = ? ORDER BY band", [capture_id])
 
 
 def get_image(conn: sqlite3.Connection, image_id: int) -> Record | None:
@@ -186,29 +203,28 @@ def latest_fix(conn: sqlite3.Connection) -> Record | None:
 
 
 def track_fixes(conn: sqlite3.Connection, acquisition_id: int) -> list[Record]:
-    return _records(
-        conn.execute(
-            "SELECT utc, lat, lon, alt, quality FROM gnss_fixes "
-            "WHERE acquisition_id = ? AND lat IS NOT NULL AND lon IS NOT NULL ORDER BY recv_mono, id",
-            [acquisition_id],
-        ).fetchall()
+    return _query(
+        conn,
+        "SELECT utc, lat, lon, alt, quality FROM gnss_fixes "
+        "WHERE acquisition_id = ? AND lat IS NOT NULL AND lon IS NOT NULL ORDER BY recv_mono, id",
+        [acquisition_id],
     )
 
 
 def track_captures(conn: sqlite3.Connection, acquisition_id: int) -> list[Record]:
-    return _records(
-        conn.execute(
-            "SELECT trigger_wall AS utc, lat, lon, alt, fix_quality AS quality FROM captures "
-            "WHERE acquisition_id = ? AND lat IS NOT NULL AND lon IS NOT NULL ORDER BY seq",
-            [acquisition_id],
-        ).fetchall()
+    return _query(
+        conn,
+        "SELECT trigger_wall AS utc, lat, lon, alt, fix_quality AS quality FROM captures "
+        "WHERE acquisition_id = ? AND lat IS NOT NULL AND lon IS NOT NULL ORDER BY seq",
+        [acquisition_id],
     )
 
 
 # -- rows and stocks --------------------------------------------------------------------------------------
 def list_rows(conn: sqlite3.Connection) -> list[Record]:
     """Every row known to the logbook (rows table, stocks or acquisitions), with counts and endpoints."""
-    rows = conn.execute(
+    records = _query(
+        conn,
         """
         WITH names AS (
           SELECT name FROM rows
@@ -219,9 +235,8 @@ def list_rows(conn: sqlite3.Connection) -> list[Record]:
           (SELECT COUNT(*) FROM acquisitions a WHERE a.row = n.name) AS acquisitions,
           (SELECT MAX(started_at) FROM acquisitions a WHERE a.row = n.name) AS last_acquired_at
         FROM names n LEFT JOIN rows r ON r.name = n.name
-        """
-    ).fetchall()
-    records = _records(rows)
+        """,
+    )
     for rec in records:
         rec["ends"] = row_ends(conn, rec["name"])
     return records
@@ -273,7 +288,9 @@ def list_stocks(
     offset: int = 0,
 ) -> tuple[list[Record], int]:
     """Stocks with their latest observation (or their observation in ``acquisition_id``)."""
-    obs_filter, params = ("AND o2.acquisition_id = ?", [acquisition_id]) if acquisition_id is not None else ("", [])
+    obs_filter, params = (
+        ("AND o2.acquisition_id = ?", [acquisition_id]) if acquisition_id is not None else ("", [])
+    )
     clauses, where_params = [], []
     for column, value in (("s.row", row), ("s.status", status)):
         if value is not None:
@@ -286,7 +303,7 @@ def list_stocks(
     if limit is not None:
         sql += " LIMIT ? OFFSET ?"
         page = [limit, offset]
-    return _records(conn.execute(sql, [*params, *where_params, *page]).fetchall()), total
+    return _query(conn, sql, [*params, *where_params, *page]), total
 
 
 def get_stock(conn: sqlite3.Connection, stock_id: int) -> Record | None:
@@ -295,23 +312,21 @@ def get_stock(conn: sqlite3.Connection, stock_id: int) -> Record | None:
 
 def unmatched_observations(conn: sqlite3.Connection, acquisition_id: int) -> list[Record]:
     """Observations of an acquisition that match no persistent stock (new stocks, fragments)."""
-    return _records(
-        conn.execute(
-            "SELECT o.*, a.started_at AS observed_at, a.row AS row FROM stock_observations o "
-            "JOIN acquisitions a ON a.id = o.acquisition_id "
-            "WHERE o.acquisition_id = ? AND o.stock_id IS NULL ORDER BY o.target_index, o.id",
-            [acquisition_id],
-        ).fetchall()
+    return _query(
+        conn,
+        "SELECT o.*, a.started_at AS observed_at, a.row AS row FROM stock_observations o "
+        "JOIN acquisitions a ON a.id = o.acquisition_id "
+        "WHERE o.acquisition_id = ? AND o.stock_id IS NULL ORDER BY o.target_index, o.id",
+        [acquisition_id],
     )
 
 
 def stock_history(conn: sqlite3.Connection, stock_id: int) -> list[Record]:
-    return _records(
-        conn.execute(
-            "SELECT o.*, a.started_at AS observed_at, a.role AS acquisition_role FROM stock_observations o "
-            "JOIN acquisitions a ON a.id = o.acquisition_id WHERE o.stock_id = ? ORDER BY a.started_at, o.id",
-            [stock_id],
-        ).fetchall()
+    return _query(
+        conn,
+        "SELECT o.*, a.started_at AS observed_at, a.role AS acquisition_role FROM stock_observations o "
+        "JOIN acquisitions a ON a.id = o.acquisition_id WHERE o.stock_id = ? ORDER BY a.started_at, o.id",
+        [stock_id],
     )
 
 
@@ -333,8 +348,10 @@ def list_jobs(
             params.append(value)
     where = (" WHERE " + " AND ".join(clauses)) if clauses else ""
     total = _count(conn, f"SELECT COUNT(*) FROM jobs{where}", params)
-    rows = conn.execute(f"SELECT * FROM jobs{where} ORDER BY id DESC LIMIT ? OFFSET ?", [*params, limit, offset])
-    return _records(rows.fetchall()), total
+    rows = _query(
+        conn, f"SELECT * FROM jobs{where} ORDER BY id DESC LIMIT ? OFFSET ?", [*params, limit, offset]
+    )
+    return rows, total
 
 
 def get_job(conn: sqlite3.Connection, job_id: int) -> Record | None:
@@ -345,12 +362,14 @@ def job_stages(conn: sqlite3.Connection, job_ids: Sequence[int]) -> dict[int, li
     if not job_ids:
         return {}
     marks = ", ".join("?" * len(job_ids))
-    rows = conn.execute(
-        f"SELECT * FROM job_stages WHERE job_id IN ({marks}) ORDER BY job_id, started_at, rowid", list(job_ids)
-    ).fetchall()
+    rows = _query(
+        conn,
+        f"SELECT * FROM job_stages WHERE job_id IN ({marks}) ORDER BY job_id, started_at, rowid",
+        list(job_ids),
+    )
     out: dict[int, list[Record]] = {int(i): [] for i in job_ids}
     for r in rows:
-        out[int(r["job_id"])].append(dict(r))
+        out[int(r["job_id"])].append(r)
     return out
 
 

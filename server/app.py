@@ -71,7 +71,7 @@ def create_app(
         summary="Vine-by-vine mapping appliance: capture control, acquisitions, images, stocks.",
         description=(
             "Bearer tokens with roles: **driver** (status, start, stop), **office** (read everything), "
-            "**admin** (everything). Errors share one shape: `{\"error\": {status, code, message, details}}`."
+            '**admin** (everything). Errors share one shape: `{"error": {status, code, message, details}}`.'
         ),
         version=health._version(),
         lifespan=lifespan,
@@ -96,7 +96,9 @@ def create_app(
     # outermost last: metrics see every answer, the body limit runs before any route
     app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_body_bytes)
     app.add_middleware(SecurityHeadersMiddleware)
-    templates = RouteTemplates(lambda: app.openapi()["paths"], extra=("/", "/driver", "/office", "/static/{name}", "/openapi.json"))
+    templates = RouteTemplates(
+        lambda: app.openapi()["paths"], extra=("/", "/driver", "/office", "/static/{name}", "/openapi.json")
+    )
     app.add_middleware(MetricsMiddleware, metrics=app.state.metrics, templates=templates)
     return app
 
@@ -120,6 +122,13 @@ def _errors_as_json(status: str, response: dict[str, Any]) -> None:
     if status.startswith("2"):
         return
     content = response.get("content", {})
-    error = next((body for body in content.values() if body.get("schema", {}).get("$ref", "").endswith("/ErrorResponse")), None)
+    error = next(
+        (
+            body
+            for body in content.values()
+            if body.get("schema", {}).get("$ref", "").endswith("/ErrorResponse")
+        ),
+        None,
+    )
     if error is not None:
         response["content"] = {"application/json": error}

@@ -38,7 +38,7 @@ CODES = {
 class ErrorDetail(BaseModel):
     """One problem found in a request (validation errors list one per field)."""
 
-    loc: list[str | int] = Field(description="Where: e.g. [\"query\", \"limit\"].")
+    loc: list[str | int] = Field(description='Where: e.g. ["query", "limit"].')
     msg: str = Field(description="What is wrong, in words.")
     type: str = Field(description="Machine-readable kind of problem.")
 
@@ -47,9 +47,13 @@ class ErrorBody(BaseModel):
     """What went wrong."""
 
     status: int = Field(description="The HTTP status code, repeated.")
-    code: str = Field(description="Stable machine-readable code, e.g. not_found, forbidden, validation_error.")
+    code: str = Field(
+        description="Stable machine-readable code, e.g. not_found, forbidden, validation_error."
+    )
     message: str = Field(description="Human-readable explanation.")
-    details: list[ErrorDetail] | None = Field(default=None, description="Per-field problems, for validation errors.")
+    details: list[ErrorDetail] | None = Field(
+        default=None, description="Per-field problems, for validation errors."
+    )
 
 
 class ErrorResponse(BaseModel):
@@ -80,7 +84,9 @@ def error_response(
     headers: dict[str, str] | None = None,
 ) -> JSONResponse:
     body = ErrorResponse(
-        error=ErrorBody(status=status, code=code or CODES.get(status, "error"), message=message, details=details)
+        error=ErrorBody(
+            status=status, code=code or CODES.get(status, "error"), message=message, details=details
+        )
     )
     return JSONResponse(body.model_dump(mode="json"), status_code=status, headers=headers)
 

@@ -57,7 +57,11 @@ def parse_range(header: str | None, size: int) -> list[ByteRange] | None:
         if start < size:
             ranges.append((start, min(int(last) + 1, size) if last else size))
     if not ranges:
-        raise ApiError(416, f"no requested range within the file's {size} bytes", headers={"Content-Range": f"bytes */{size}"})
+        raise ApiError(
+            416,
+            f"no requested range within the file's {size} bytes",
+            headers={"Content-Range": f"bytes */{size}"},
+        )
     return ranges
 
 
@@ -123,7 +127,9 @@ def render_thumbnail(data: bytes, size: int) -> bytes:
     h, w = img.shape[:2]
     factor = size / max(h, w)
     if factor < 1:
-        img = cv2.resize(img, (max(1, round(w * factor)), max(1, round(h * factor))), interpolation=cv2.INTER_AREA)
+        img = cv2.resize(
+            img, (max(1, round(w * factor)), max(1, round(h * factor))), interpolation=cv2.INTER_AREA
+        )
     ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 80])
     if not ok:
         raise ThumbnailError("JPEG encoding failed")

@@ -40,7 +40,9 @@ class BodyLimitMiddleware:
                 await error_response(400, "invalid Content-Length")(scope, receive, send)
                 return
             if int(declared) > self.max_bytes:
-                await error_response(413, f"request body larger than {self.max_bytes} bytes")(scope, receive, send)
+                await error_response(413, f"request body larger than {self.max_bytes} bytes")(
+                    scope, receive, send
+                )
                 return
         seen = 0
         started = False
@@ -97,7 +99,9 @@ class RouteTemplates:
     def __call__(self, path: str) -> str:
         if self._compiled is None:
             templates = sorted({*self._paths(), *self._extra}, key=lambda t: (t.count("{"), -len(t)))
-            self._compiled = [(re.compile("^" + re.sub(r"\\{[^/]+?\\}", "[^/]+", re.escape(t)) + "$"), t) for t in templates]
+            self._compiled = [
+                (re.compile("^" + re.sub(r"\\{[^/]+?\\}", "[^/]+", re.escape(t)) + "$"), t) for t in templates
+            ]
         for pattern, template in self._compiled:
             if pattern.match(path):
                 return template

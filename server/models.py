@@ -51,7 +51,9 @@ class JobSummary(Model):
 class JobStage(Model):
     """One stage of a job."""
 
-    stage: str = Field(description="Stage name: detect, sfm, georef, dense, stocks, register, reflectance, publish.")
+    stage: str = Field(
+        description="Stage name: detect, sfm, georef, dense, stocks, register, reflectance, publish."
+    )
     state: str | None = Field(default=None, description="running, done or failed.")
     started_at: str | None = Field(default=None, description="When the stage started (ISO UTC).")
     finished_at: str | None = Field(default=None, description="When the stage ended (ISO UTC).")
@@ -73,7 +75,9 @@ class Job(Model):
     error: str | None = Field(default=None, description="Error of the last failed attempt.")
     worker: str | None = Field(default=None, description="Worker that holds the job.")
     heartbeat_at: str | None = Field(default=None, description="Last heartbeat of that worker (ISO UTC).")
-    next_attempt_at: str | None = Field(default=None, description="When a failed attempt is retried (ISO UTC).")
+    next_attempt_at: str | None = Field(
+        default=None, description="When a failed attempt is retried (ISO UTC)."
+    )
     created_at: str = Field(description="When the job was queued (ISO UTC).")
     started_at: str | None = Field(default=None, description="When it started (ISO UTC).")
     finished_at: str | None = Field(default=None, description="When it ended (ISO UTC).")
@@ -87,8 +91,12 @@ class Acquisition(Model):
     id: int = Field(description="Acquisition id.")
     uuid: str = Field(description="Globally unique id.")
     row: str | None = Field(default=None, description="Row name or number; null until assigned.")
-    row_assigned_by: str | None = Field(default=None, description="driver, track (nearest reference track) or admin.")
-    row_needs_confirmation: bool = Field(default=False, description="The track assignment is uncertain: confirm it.")
+    row_assigned_by: str | None = Field(
+        default=None, description="driver, track (nearest reference track) or admin."
+    )
+    row_needs_confirmation: bool = Field(
+        default=False, description="The track assignment is uncertain: confirm it."
+    )
     role: str = Field(description="reference or target.")
     state: str = Field(description="recording, finishing, closed, interrupted or error.")
     state_message: str | None = Field(default=None, description="Why it is in that state.")
@@ -113,7 +121,9 @@ class Acquisition(Model):
                 progress=rec["job_progress"],
                 message=rec["job_message"],
             )
-        return cls.model_validate({**rec, "row_needs_confirmation": bool(rec.get("row_needs_confirmation")), "job": job})
+        return cls.model_validate(
+            {**rec, "row_needs_confirmation": bool(rec.get("row_needs_confirmation")), "job": job}
+        )
 
 
 class StartRequest(Model):
@@ -122,16 +132,26 @@ class StartRequest(Model):
     model_config = ConfigDict(extra="forbid")
 
     row: str | None = Field(
-        default=None, min_length=1, max_length=64, pattern=r"^[\w .:/#-]+$", description="Row name or number; optional."
+        default=None,
+        min_length=1,
+        max_length=64,
+        pattern=r"^[\w .:/#-]+$",
+        description="Row name or number; optional.",
     )
-    role: Literal["reference", "target"] | None = Field(default=None, description="Pass role; the daemon's default if unset.")
+    role: Literal["reference", "target"] | None = Field(
+        default=None, description="Pass role; the daemon's default if unset."
+    )
 
 
 class ControlReply(Model):
     """What the capture daemon answered."""
 
-    state: str = Field(description="Daemon state after the command (idle, starting, recording, finishing, error).")
-    acquisition_id: int | None = Field(default=None, description="Acquisition being recorded or just stopped.")
+    state: str = Field(
+        description="Daemon state after the command (idle, starting, recording, finishing, error)."
+    )
+    acquisition_id: int | None = Field(
+        default=None, description="Acquisition being recorded or just stopped."
+    )
     message: str | None = Field(default=None, description="Daemon message, if any.")
     daemon: dict[str, Any] = Field(description="The daemon's whole reply.")
 
@@ -158,7 +178,9 @@ class DaemonStatus(Model):
 class GnssStatus(Model):
     """Latest GNSS fix."""
 
-    quality: int | None = Field(default=None, description="GGA quality: 0 none, 1 GPS, 2 DGPS, 4 RTK fixed, 5 RTK float.")
+    quality: int | None = Field(
+        default=None, description="GGA quality: 0 none, 1 GPS, 2 DGPS, 4 RTK fixed, 5 RTK float."
+    )
     quality_name: str = Field(description="The quality in words.")
     sats: int | None = Field(default=None, description="Satellites used.")
     hdop: float | None = Field(default=None, description="Horizontal dilution of precision.")
@@ -172,7 +194,9 @@ class GnssStatus(Model):
 class CameraStatus(Model):
     """The camera."""
 
-    connected: bool | None = Field(default=None, description="Camera connected, per the daemon; null if unknown.")
+    connected: bool | None = Field(
+        default=None, description="Camera connected, per the daemon; null if unknown."
+    )
     temperatures: list[float | None] = Field(default_factory=list, description="Sensor temperatures, deg C.")
     light: Light = Field(description="green connected, red disconnected, grey unknown.")
 
@@ -288,7 +312,9 @@ class TrackProperties(Model):
     """About a track."""
 
     acquisition_id: int = Field(description="Its acquisition.")
-    source: Literal["fixes", "captures"] = Field(description="Built from every GNSS fix or from capture positions.")
+    source: Literal["fixes", "captures"] = Field(
+        description="Built from every GNSS fix or from capture positions."
+    )
     points: int = Field(description="Positions recorded (before any thinning).")
     returned: int = Field(description="Positions in the geometry.")
     start: str | None = Field(default=None, description="Time of the first position.")
@@ -311,15 +337,23 @@ class StockProperties(Model):
     stock_id: int | None = Field(description="Persistent stock id; null for a stock matching none (new).")
     row: str | None = Field(default=None, description="Its row.")
     ordinal: int | None = Field(default=None, description="Position along the row in the reference.")
-    status: str | None = Field(default=None, description="Stock status: active, missing, dead; 'unmatched' if new.")
-    x: float | None = Field(default=None, description="Reference (or observed, if new) position, projected CRS, metres.")
+    status: str | None = Field(
+        default=None, description="Stock status: active, missing, dead; 'unmatched' if new."
+    )
+    x: float | None = Field(
+        default=None, description="Reference (or observed, if new) position, projected CRS, metres."
+    )
     y: float | None = Field(default=None, description="Reference position, northing, metres.")
     z: float | None = Field(default=None, description="Reference height, metres.")
     height_m: float | None = Field(default=None, description="Stock height, metres.")
     acquisition_id: int | None = Field(default=None, description="Acquisition of the observation shown.")
     observed_at: str | None = Field(default=None, description="When that acquisition started (ISO UTC).")
-    observation_status: str | None = Field(default=None, description="matched, new, missing, merged or fragment.")
-    observed_x: float | None = Field(default=None, description="Registered position in that acquisition, easting.")
+    observation_status: str | None = Field(
+        default=None, description="matched, new, missing, merged or fragment."
+    )
+    observed_x: float | None = Field(
+        default=None, description="Registered position in that acquisition, easting."
+    )
     observed_y: float | None = Field(default=None, description="Registered position, northing.")
     observed_z: float | None = Field(default=None, description="Registered position, height.")
     ndvi: float | None = Field(default=None, description="NDVI of the stock in that acquisition.")
@@ -395,7 +429,9 @@ class RowProperties(Model):
     crs: str | None = Field(default=None, description="Projected CRS of its geometry work, e.g. EPSG:32632.")
     stocks: int = Field(description="Persistent stocks in the row.")
     acquisitions: int = Field(description="Acquisitions of the row.")
-    last_acquired_at: str | None = Field(default=None, description="Start of its newest acquisition (ISO UTC).")
+    last_acquired_at: str | None = Field(
+        default=None, description="Start of its newest acquisition (ISO UTC)."
+    )
 
 
 class RowFeature(Model):

@@ -48,7 +48,9 @@ def make_env(root: Path, **fill_args: Any) -> Env:
 
 
 def make_app(env: Env, **kw: Any) -> FastAPI:
-    return create_app(settings(**kw), logbook_path=env.logbook_path, data_dir=env.data_dir, control_socket=env.socket)
+    return create_app(
+        settings(**kw), logbook_path=env.logbook_path, data_dir=env.data_dir, control_socket=env.socket
+    )
 
 
 class LiveServer:

@@ -102,7 +102,11 @@ def test_start_without_body_and_bad_body(client: TestClient, daemon: RecordingDa
 
 
 def test_start_with_no_daemon_is_503(client: TestClient) -> None:
-    assert_error(client.post("/api/v1/acquisitions/start", headers=DRIVER, json={"row": "1"}), 503, "daemon_unreachable")
+    assert_error(
+        client.post("/api/v1/acquisitions/start", headers=DRIVER, json={"row": "1"}),
+        503,
+        "daemon_unreachable",
+    )
     assert_error(client.post("/api/v1/acquisitions/stop", headers=DRIVER), 503)
 
 
@@ -110,7 +114,11 @@ def test_start_with_no_daemon_is_503(client: TestClient) -> None:
 def test_acquisitions_list_filters_and_pages(client: TestClient, env: Env) -> None:
     f = env.filled
     page = client.get("/api/v1/acquisitions", headers=OFFICE).json()
-    assert page["total"] == 3 and [a["id"] for a in page["items"]] == [f.target_id, f.reference_id, f.other_id]
+    assert page["total"] == 3 and [a["id"] for a in page["items"]] == [
+        f.target_id,
+        f.reference_id,
+        f.other_id,
+    ]
     target = page["items"][0]
     assert target["captures"] == 4 and target["images"] == 20 and target["images_downloaded"] == 19
     assert target["job"]["state"] == "running" and target["job"]["stage"] == "register"
@@ -123,10 +131,14 @@ def test_acquisitions_list_filters_and_pages(client: TestClient, env: Env) -> No
     assert get("state=recording")["total"] == 0
     assert [a["id"] for a in get("since=2026-05-04")["items"]] == [f.target_id, f.reference_id]
     assert [a["id"] for a in get("until=2026-05-04T09:30:00Z")["items"]] == [f.other_id]
-    assert [a["id"] for a in get("since=2026-05-04T11:30:00%2B02:00&until=2026-06-01")["items"]] == [f.reference_id]
+    assert [a["id"] for a in get("since=2026-05-04T11:30:00%2B02:00&until=2026-06-01")["items"]] == [
+        f.reference_id
+    ]
     assert [a["id"] for a in get("since=2026-05-04T09:30:00.001")["items"]] == [f.target_id]
     paged = get("limit=1&offset=1")
-    assert paged["total"] == 3 and paged["limit"] == 1 and [a["id"] for a in paged["items"]] == [f.reference_id]
+    assert (
+        paged["total"] == 3 and paged["limit"] == 1 and [a["id"] for a in paged["items"]] == [f.reference_id]
+    )
     assert_error(client.get("/api/v1/acquisitions?limit=0", headers=OFFICE), 422)
     assert_error(client.get("/api/v1/acquisitions?since=yesterday", headers=OFFICE), 422)
 
@@ -160,15 +172,32 @@ def test_promote_target_to_reference(client: TestClient, env: Env) -> None:
 def test_promote_refuses_open_or_rowless(env: Env) -> None:
     with Logbook(env.logbook_path) as lb:
         recording, _ = lb.submit(
-            lambda c: add_acquisition(c, row="5", role="target", state="recording", started=_now(), grade="gps", seconds=0)
+            lambda c: add_acquisition(
+                c, row="5", role="target", state="recording", started=_now(), grade="gps", seconds=0
+            )
         ).result()
         rowless, _ = lb.submit(
-            lambda c: add_acquisition(c, row=None, role="target", state="closed", started=_now(), grade="gps", seconds=3)
+            lambda c: add_acquisition(
+                c, row=None, role="target", state="closed", started=_now(), grade="gps", seconds=3
+            )
         ).result()
     with TestClient(make_app(env)) as client:
-        assert "recording" in assert_error(client.post(f"/api/v1/acquisitions/{recording}/promote", headers=ADMIN), 409)["message"]
-        assert "no row" in assert_error(client.post(f"/api/v1/acquisitions/{rowless}/promote", headers=ADMIN), 409)["message"]
-        assert client.get("/api/v1/rows/5", headers=OFFICE).json()["properties"]["reference_acquisition_id"] is None
+        assert (
+            "recording"
+            in assert_error(client.post(f"/api/v1/acquisitions/{recording}/promote", headers=ADMIN), 409)[
+                "message"
+            ]
+        )
+        assert (
+            "no row"
+            in assert_error(client.post(f"/api/v1/acquisitions/{rowless}/promote", headers=ADMIN), 409)[
+                "message"
+            ]
+        )
+        assert (
+            client.get("/api/v1/rows/5", headers=OFFICE).json()["properties"]["reference_acquisition_id"]
+            is None
+        )
 
 
 def _now():  # type: ignore[no-untyped-def]
@@ -183,7 +212,11 @@ def test_captures_and_their_images(client: TestClient, env: Env) -> None:
     page = client.get(f"/api/v1/captures?acquisition_id={f.reference_id}", headers=OFFICE).json()
     assert page["total"] == 4 and [c["seq"] for c in page["items"]] == [0, 1, 2, 3]
     first = page["items"][0]
-    assert first["sunshine"] == [1200, 1300, 1400, 1500, 40000] and first["temperatures"] == [41.5, 43.0, None]
+    assert first["sunshine"] == [1200, 1300, 1400, 1500, 40000] and first["temperatures"] == [
+        41.5,
+        43.0,
+        None,
+    ]
     assert first["angles"] == [30.0, 0.5, -1.0] and first["fix_quality"] == 4
     assert client.get("/api/v1/captures?limit=3&offset=6", headers=OFFICE).json()["total"] == 8
     detail = client.get(f"/api/v1/captures/{first['id']}", headers=OFFICE).json()
@@ -209,10 +242,16 @@ def test_file_download_whole_and_ranges(client: TestClient, env: Env) -> None:
     assert hashlib.sha256(whole.content).hexdigest() == meta["sha256"] and meta["size"] == len(data)
 
     def ranged(spec: str):  # type: ignore[no-untyped-def]
-        return client.get(f"/api/v1/images/{image_id}/file", headers={**OFFICE, "Range": spec.encode("latin-1")})
+        return client.get(
+            f"/api/v1/images/{image_id}/file", headers={**OFFICE, "Range": spec.encode("latin-1")}
+        )
 
     r = ranged("bytes=0-9")
-    assert r.status_code == 206 and r.content == data[:10] and r.headers["content-range"] == f"bytes 0-9/{len(data)}"
+    assert (
+        r.status_code == 206
+        and r.content == data[:10]
+        and r.headers["content-range"] == f"bytes 0-9/{len(data)}"
+    )
     r = ranged("bytes=-5")
     assert r.status_code == 206 and r.content == data[-5:]
     r = ranged("bytes=100-")
@@ -222,16 +261,27 @@ def test_file_download_whole_and_ranges(client: TestClient, env: Env) -> None:
     r = ranged("bytes=0-1, 20-29")
     assert r.status_code == 206 and r.headers["content-type"].startswith("multipart/byteranges")
     assert data[:2] in r.content and data[20:30] in r.content
-    for ignored in ("bytes=5-1", "lines=0-3", "bytes=abc", "bytes=²-3"):  # ignored as RFC 9110 allows: whole file
+    for ignored in (
+        "bytes=5-1",
+        "lines=0-3",
+        "bytes=abc",
+        "bytes=²-3",
+    ):  # ignored as RFC 9110 allows: whole file
         r = ranged(ignored)
         assert r.status_code == 200 and r.content == data, ignored
     err = assert_error(ranged(f"bytes={len(data)}-"), 416, "range_not_satisfiable")
     assert "bytes" in err["message"]
     assert ranged(f"bytes={len(data)}-").headers["content-range"] == f"bytes */{len(data)}"
-    assert_error(client.get(f"/api/v1/images/{env.filled.pending_image_id}/file", headers=OFFICE), 409, "not_downloaded")
+    assert_error(
+        client.get(f"/api/v1/images/{env.filled.pending_image_id}/file", headers=OFFICE),
+        409,
+        "not_downloaded",
+    )
 
 
-def test_thumbnails_made_once_and_cached(client: TestClient, env: Env, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_thumbnails_made_once_and_cached(
+    client: TestClient, env: Env, monkeypatch: pytest.MonkeyPatch
+) -> None:
     f = env.filled
     rgb = next(i for i, p in f.files.items() if p.name.endswith("_RGB.JPG"))
     band = next(i for i, p in f.files.items() if p.name.endswith("_NIR.TIF"))
@@ -243,7 +293,9 @@ def test_thumbnails_made_once_and_cached(client: TestClient, env: Env, monkeypat
     tif = client.get(f"/api/v1/images/{band}/thumbnail", headers=OFFICE)
     timg = cv2.imdecode(np.frombuffer(tif.content, np.uint8), cv2.IMREAD_UNCHANGED)
     assert timg is not None
-    assert timg.shape[:2] == (24, 32) and timg.dtype == np.uint8 and timg.max() > timg.min()  # 16-bit stretched
+    assert (
+        timg.shape[:2] == (24, 32) and timg.dtype == np.uint8 and timg.max() > timg.min()
+    )  # 16-bit stretched
     cached = sorted(p.name for p in (env.data_dir / ".thumbnails").iterdir())
     assert len(cached) == 2 and all(p.endswith(".jpg") for p in cached)
 
@@ -268,11 +320,18 @@ def test_track_from_fixes_or_captures(client: TestClient, env: Env) -> None:
     t = client.get(f"/api/v1/track/{f.reference_id}", headers=OFFICE).json()
     assert t["type"] == "Feature" and t["geometry"]["type"] == "LineString"
     p = t["properties"]
-    assert p["source"] == "fixes" and p["points"] == 21 == p["returned"] and p["quality_min"] == p["quality_max"] == 4
+    assert (
+        p["source"] == "fixes"
+        and p["points"] == 21 == p["returned"]
+        and p["quality_min"] == p["quality_max"] == 4
+    )
     lon, lat, alt = t["geometry"]["coordinates"][0]
     assert 9.5 < lon < 9.6 and 46.7 < lat < 46.8 and alt == 432.0
     thin = client.get(f"/api/v1/track/{f.reference_id}?max_points=5", headers=OFFICE).json()
-    assert thin["properties"]["returned"] == 5 and thin["geometry"]["coordinates"][-1] == t["geometry"]["coordinates"][-1]
+    assert (
+        thin["properties"]["returned"] == 5
+        and thin["geometry"]["coordinates"][-1] == t["geometry"]["coordinates"][-1]
+    )
     caps = client.get(f"/api/v1/track/{f.target_id}?source=captures", headers=OFFICE).json()
     assert caps["properties"]["source"] == "captures" and len(caps["geometry"]["coordinates"]) == 4
     empty = client.get(f"/api/v1/track/{f.other_id}", headers=OFFICE).json()
@@ -301,7 +360,10 @@ def test_row_stocks_latest_or_per_acquisition(client: TestClient, env: Env) -> N
     assert first["geometry"]["type"] == "Point" and first["id"] == first["properties"]["stock_id"]
     assert first["properties"]["acquisition_id"] == f.target_id and first["properties"]["ndvi"] == 0.55
     missing = next(s for s in latest["features"] if s["id"] == f.missing_stock_id)
-    assert missing["properties"]["status"] == "missing" and missing["properties"]["observation_status"] == "missing"
+    assert (
+        missing["properties"]["status"] == "missing"
+        and missing["properties"]["observation_status"] == "missing"
+    )
 
     ref = client.get(f"/api/v1/rows/1/stocks?acquisition_id={f.reference_id}", headers=OFFICE).json()
     assert {s["properties"]["acquisition_id"] for s in ref["features"]} == {f.reference_id}
@@ -339,12 +401,18 @@ def test_stocks_paged_one_and_history(client: TestClient, env: Env) -> None:
 
 def test_malformed_json_columns_do_not_break_the_api(env: Env) -> None:
     with Logbook(env.logbook_path) as lb:
-        lb.execute("UPDATE captures SET sunshine = 'garbage', temperatures = '[1, \"x\"]' WHERE id = 1").result()
-        lb.execute("UPDATE stock_observations SET transform = '[1,2]', reflectance = '[]' WHERE id = 1").result()
+        lb.execute(
+            "UPDATE captures SET sunshine = 'garbage', temperatures = '[1, \"x\"]' WHERE id = 1"
+        ).result()
+        lb.execute(
+            "UPDATE stock_observations SET transform = '[1,2]', reflectance = '[]' WHERE id = 1"
+        ).result()
     with TestClient(make_app(env)) as client:
         cap = client.get("/api/v1/captures/1", headers=OFFICE).json()
         assert cap["sunshine"] is None and cap["temperatures"] is None
-        obs = client.get(f"/api/v1/stocks/{env.filled.stock_ids[0]}/history", headers=OFFICE).json()["observations"]
+        obs = client.get(f"/api/v1/stocks/{env.filled.stock_ids[0]}/history", headers=OFFICE).json()[
+            "observations"
+        ]
         assert obs[0]["transform"] is None and obs[0]["reflectance"] is None
 
 
@@ -352,7 +420,10 @@ def test_malformed_json_columns_do_not_break_the_api(env: Env) -> None:
 def test_jobs_with_stages(client: TestClient, env: Env) -> None:
     f = env.filled
     page = client.get("/api/v1/jobs", headers=OFFICE).json()
-    assert page["total"] == 2 and [j["acquisition_id"] for j in page["items"]] == [f.target_id, f.reference_id]
+    assert page["total"] == 2 and [j["acquisition_id"] for j in page["items"]] == [
+        f.target_id,
+        f.reference_id,
+    ]
     running = page["items"][0]
     assert running["state"] == "running" and [s["stage"] for s in running["stages"]][-1] == "register"
     assert running["stages"][-1]["state"] == "running" and running["stages"][0]["seconds"] == 10.0
@@ -378,18 +449,22 @@ def test_exports_geojson_and_csv(client: TestClient, env: Env) -> None:
 
     caps = client.get(f"/api/v1/exports/captures.csv?acquisition_id={f.reference_id}", headers=OFFICE)
     cap_rows = list(csv.DictReader(io.StringIO(caps.text)))
-    assert [r["seq"] for r in cap_rows] == ["0", "1", "2", "3"] and json.loads(cap_rows[0]["sunshine"])[4] == 40000
+    assert [r["seq"] for r in cap_rows] == ["0", "1", "2", "3"] and json.loads(cap_rows[0]["sunshine"])[
+        4
+    ] == 40000
     assert_error(client.get("/api/v1/exports/captures.csv", headers=OFFICE), 422)
     assert_error(client.get("/api/v1/exports/stocks.csv?acquisition_id=999", headers=OFFICE), 404)
 
 
 def test_csv_cells_never_start_a_formula(env: Env) -> None:
     with Logbook(env.logbook_path) as lb:
-        lb.execute("UPDATE stocks SET row = '=HYPERLINK(\"http://x\")' WHERE id = ?", [env.filled.stock_ids[0]]).result()
+        lb.execute(
+            "UPDATE stocks SET row = '=HYPERLINK(\"http://x\")' WHERE id = ?", [env.filled.stock_ids[0]]
+        ).result()
     with TestClient(make_app(env)) as client:
         text = client.get("/api/v1/exports/stocks.csv", headers=OFFICE).text
         cells = [r["row"] for r in csv.DictReader(io.StringIO(text))]
-        assert "'=HYPERLINK(\"http://x\")" in cells and not any(c.startswith("=") for c in cells)
+        assert '\'=HYPERLINK("http://x")' in cells and not any(c.startswith("=") for c in cells)
 
 
 # -- metrics, errors, pages -------------------------------------------------------------------------------
@@ -406,10 +481,15 @@ def test_metrics_in_prometheus_text(client: TestClient, env: Env) -> None:
             continue
         name, value = line.rsplit(" ", 1)
         samples[name] = float(value)
-    assert samples['vinemap_http_requests_total{method="GET",route="/api/v1/images/{image_id}",status="200"}'] == 2
+    assert (
+        samples['vinemap_http_requests_total{method="GET",route="/api/v1/images/{image_id}",status="200"}']
+        == 2
+    )
     assert samples['vinemap_http_requests_total{method="GET",route="unmatched",status="404"}'] == 1
     assert samples["vinemap_captures"] == 8 and samples["vinemap_images_downloaded"] == 39
-    assert samples['vinemap_acquisitions{state="closed"}'] == 3 and samples['vinemap_jobs{state="running"}'] == 1
+    assert (
+        samples['vinemap_acquisitions{state="closed"}'] == 3 and samples['vinemap_jobs{state="running"}'] == 1
+    )
     assert samples['vinemap_stocks{status="missing"}'] == 1 and samples["vinemap_capture_daemon_up"] == 0
     assert samples["vinemap_disk_free_bytes"] > 0
 
@@ -450,9 +530,13 @@ def test_pages_are_served_with_no_external_assets(client: TestClient) -> None:
 def test_recording_acquisition_shows_on_status_when_daemon_is_down(env: Env) -> None:
     with Logbook(env.logbook_path) as lb:
         acq, _ = lb.submit(
-            lambda c: add_acquisition(c, row="4", role="target", state="recording", started=_now(), grade="rtk", seconds=0)
+            lambda c: add_acquisition(
+                c, row="4", role="target", state="recording", started=_now(), grade="rtk", seconds=0
+            )
         ).result()
-        lb.insert("captures", {"acquisition_id": acq, "seq": 0, "trigger_wall": iso(_now()), "trigger_mono": 1.0}).result()
+        lb.insert(
+            "captures", {"acquisition_id": acq, "seq": 0, "trigger_wall": iso(_now()), "trigger_mono": 1.0}
+        ).result()
     with TestClient(make_app(env)) as client:
         s = client.get("/api/v1/status", headers=DRIVER).json()
         assert s["daemon"]["reachable"] is False and s["acquisition"]["id"] == acq and s["captures"] == 1

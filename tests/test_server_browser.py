@@ -32,8 +32,16 @@ def browser() -> Iterator[object]:
 
     options = webdriver.ChromeOptions()
     options.binary_location = str(CHROMIUM)
-    for flag in ("--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
-                 "--disable-component-update", "--disable-sync", "--no-first-run", "--window-size=720,1100"):
+    for flag in (
+        "--headless",
+        "--no-sandbox",
+        "--disable-gpu",
+        "--disable-background-networking",
+        "--disable-component-update",
+        "--disable-sync",
+        "--no-first-run",
+        "--window-size=720,1100",
+    ):
         options.add_argument(flag)
     driver = webdriver.Chrome(service=Service(str(CHROMEDRIVER)), options=options)
     driver.set_page_load_timeout(30)
@@ -62,7 +70,10 @@ def enter_token(driver, wait, secret: str) -> None:  # type: ignore[no-untyped-d
 
 
 def test_driver_page_start_count_stop(
-    browser, env: Env, daemon: RecordingDaemon, tmp_path: Path  # type: ignore[no-untyped-def]
+    browser,
+    env: Env,
+    daemon: RecordingDaemon,
+    tmp_path: Path,  # type: ignore[no-untyped-def]
 ) -> None:
     from selenium.webdriver.common.by import By
     from selenium.webdriver.support.ui import WebDriverWait
@@ -86,7 +97,11 @@ def test_driver_page_start_count_stop(
         button.click()
         wait.until(lambda d: button.text == "Stop")
         assert daemon.requests[-1]["cmd"] == "start" or any(r["cmd"] == "start" for r in daemon.requests)
-        assert next(r for r in daemon.requests if r["cmd"] == "start") == {"cmd": "start", "row": "13", "role": "target"}
+        assert next(r for r in daemon.requests if r["cmd"] == "start") == {
+            "cmd": "start",
+            "row": "13",
+            "role": "target",
+        }
         counts = []
 
         def counted_up(d) -> bool:  # type: ignore[no-untyped-def]

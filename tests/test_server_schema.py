@@ -51,7 +51,9 @@ def test_every_route_documents_its_response(schema_doc: dict[str, Any]) -> None:
 
 def test_every_model_field_is_described(schema_doc: dict[str, Any]) -> None:
     schemas = schema_doc["components"]["schemas"]
-    assert {"Status", "Acquisition", "Capture", "Image", "StockCollection", "Job", "ErrorResponse"} <= set(schemas)
+    assert {"Status", "Acquisition", "Capture", "Image", "StockCollection", "Job", "ErrorResponse"} <= set(
+        schemas
+    )
     for name, model in schemas.items():
         assert model.get("description"), f"model {name} has no docstring"
         for field, prop in model.get("properties", {}).items():
@@ -76,17 +78,26 @@ def test_api_conforms_to_its_schema(env: Env, daemon: RecordingDaemon) -> None:
     """
     app = make_app(env)
     api = schemathesis.openapi.from_asgi("/openapi.json", app, headers=auth("admin"))
-    operations = [result.ok() for result in api.get_all_operations()]
+    operations = [result.ok() for result in api.get_all_operations()]  # type: ignore[union-attr]
     assert len(operations) >= 24
     f = env.filled
-    known = {"acquisition_id": f.target_id, "capture_id": f.capture_ids[-1], "image_id": next(iter(f.files)),
-             "stock_id": f.stock_ids[0], "job_id": f.job_ids[-1], "row": f.row}
+    known = {
+        "acquisition_id": f.target_id,
+        "capture_id": f.capture_ids[-1],
+        "image_id": next(iter(f.files)),
+        "stock_id": f.stock_ids[0],
+        "job_id": f.job_ids[-1],
+        "row": f.row,
+    }
     try:
         for operation in operations:
             params = {p.name: known[p.name] for p in operation.path_parameters}
             query = {p.name: known[p.name] for p in operation.query if p.is_required}
             # generated everything, valid and invalid; then valid data against resources that exist
-            runs = [(GenerationMode.POSITIVE, None, None), (GenerationMode.NEGATIVE, None, None)]
+            runs: list[tuple[GenerationMode, dict[str, Any] | None, dict[str, Any] | None]] = [
+                (GenerationMode.POSITIVE, None, None),
+                (GenerationMode.NEGATIVE, None, None),
+            ]
             runs += [(GenerationMode.POSITIVE, params or None, query or None)] if params or query else []
             for mode, fixed, fixed_query in runs:
 

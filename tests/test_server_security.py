@@ -24,7 +24,12 @@ pytest_plugins = ("tests.server_fixtures",)
 
 ROLES = ("driver", "office", "admin")
 # Who may call what, written out here independently of server/auth.py; every route must be listed.
-STATUS, CONTROL, READ, ADMIN = {"driver", "office", "admin"}, {"driver", "admin"}, {"office", "admin"}, {"admin"}
+STATUS, CONTROL, READ, ADMIN = (
+    {"driver", "office", "admin"},
+    {"driver", "admin"},
+    {"office", "admin"},
+    {"admin"},
+)
 EXPECTED: dict[tuple[str, str], set[str]] = {
     ("GET", "/api/v1/status"): STATUS,
     ("POST", "/api/v1/acquisitions/start"): CONTROL,
@@ -89,8 +94,13 @@ def test_every_route_needs_a_token(client: TestClient, env: Env) -> None:
         if (method, path) in PUBLIC:
             continue
         url = concrete(env, path)
-        for headers in ({}, {"Authorization": "Bearer vm_wrong"}, {"Authorization": "Basic YWRtaW46YWRtaW4="},
-                        {"Authorization": "Bearer "}, {"Authorization": f"bearer{SECRETS['admin']}"}):
+        for headers in (
+            {},
+            {"Authorization": "Bearer vm_wrong"},
+            {"Authorization": "Basic YWRtaW46YWRtaW4="},
+            {"Authorization": "Bearer "},
+            {"Authorization": f"bearer{SECRETS['admin']}"},
+        ):
             r = client.request(method, url, headers=headers)
             assert r.status_code == 401, (method, url, headers, r.text)
             assert r.headers["www-authenticate"] == "Bearer"
@@ -175,8 +185,19 @@ def test_logbook_paths_leading_out_are_refused_unread(env: Env, secret: Path, op
     (data / "link.txt").symlink_to(secret)
     (data / "linkdir").symlink_to(env.root, target_is_directory=True)
     (data / "sub").mkdir()
-    crafted = [str(secret), "../secret.txt", "sub/../../secret.txt", "link.txt", "linkdir/secret.txt", ".", "sub",
-               "", "x\x00y", "/etc/passwd", "../../../../../../etc/passwd"]
+    crafted = [
+        str(secret),
+        "../secret.txt",
+        "sub/../../secret.txt",
+        "link.txt",
+        "linkdir/secret.txt",
+        ".",
+        "sub",
+        "",
+        "x\x00y",
+        "/etc/passwd",
+        "../../../../../../etc/passwd",
+    ]
     image_ids = list(env.filled.files)[: len(crafted)]
     conn = sqlite3.connect(env.logbook_path)
     for image_id, path in zip(image_ids, crafted, strict=True):
@@ -240,9 +261,15 @@ def test_oversized_bodies_get_413(env: Env) -> None:
     with TestClient(make_app(env, max_body_bytes=1024)) as client:
         big = b'{"row": "' + b"1" * 5000 + b'"}'
         for headers in (auth("driver"), {}):
-            r = client.post("/api/v1/acquisitions/start", headers={**headers, "Content-Type": "application/json"}, content=big)
+            r = client.post(
+                "/api/v1/acquisitions/start",
+                headers={**headers, "Content-Type": "application/json"},
+                content=big,
+            )
             assert r.status_code == 413 and r.json()["error"]["code"] == "payload_too_large"
-        r = client.request("GET", "/api/v1/status", headers=auth("driver"), content=b"x" * 2048)  # none is read
+        r = client.request(
+            "GET", "/api/v1/status", headers=auth("driver"), content=b"x" * 2048
+        )  # none is read
         assert r.status_code == 413
 
         def chunks() -> Iterator[bytes]:  # no Content-Length: counted as it streams in
@@ -255,7 +282,9 @@ def test_oversized_bodies_get_413(env: Env) -> None:
         assert r.status_code == 413 and r.json()["error"]["status"] == 413
         small = client.post("/api/v1/acquisitions/start", headers=auth("driver"), json={"row": "9" * 100})
         assert small.status_code == 422  # under the limit it reaches validation (row too long)
-        bad_length = client.post("/api/v1/acquisitions/stop", headers={**auth("driver"), "Content-Length": "abc"})
+        bad_length = client.post(
+            "/api/v1/acquisitions/stop", headers={**auth("driver"), "Content-Length": "abc"}
+        )
         assert bad_length.status_code in (400, 413)
 
 
@@ -264,7 +293,10 @@ def test_oversized_chunked_body_over_real_http(env: Env) -> None:
         conn = http.client.HTTPConnection("127.0.0.1", live.port, timeout=10)
         body = (b"x" * 1024 for _ in range(64))
         conn.request(
-            "POST", "/api/v1/acquisitions/start", body=body, encode_chunked=True,
+            "POST",
+            "/api/v1/acquisitions/start",
+            body=body,
+            encode_chunked=True,
             headers={**auth("driver"), "Content-Type": "application/json"},
         )
         r = conn.getresponse()

@@ -45,7 +45,9 @@ def list_acquisitions(
 
 
 @router.get("/{acquisition_id}", response_model=Acquisition, summary="One acquisition")
-def get_acquisition(_: CanRead, conn: Reader, acquisition_id: Annotated[int, id_path("Acquisition")]) -> Acquisition:
+def get_acquisition(
+    _: CanRead, conn: Reader, acquisition_id: Annotated[int, id_path("Acquisition")]
+) -> Acquisition:
     rec = q.get_acquisition(conn, acquisition_id)
     if rec is None:
         raise not_found("acquisition", acquisition_id)
@@ -54,7 +56,9 @@ def get_acquisition(_: CanRead, conn: Reader, acquisition_id: Annotated[int, id_
 
 @router.post("/start", response_model=ControlReply, responses=_DAEMON_ERRORS, summary="Start recording a row")
 def start(
-    who: CanControl, ctx: Ctx, request: Annotated[StartRequest | None, Body(description="Row and role.")] = None
+    who: CanControl,
+    ctx: Ctx,
+    request: Annotated[StartRequest | None, Body(description="Row and role.")] = None,
 ) -> ControlReply:
     request = request or StartRequest()
     logger.info("start row=%s role=%s asked by %s (%s)", request.row, request.role, who.name, who.role)
@@ -86,7 +90,9 @@ def promote(
 ) -> PromoteResult:
     try:
         previous = (
-            ctx.write().submit(lambda c: q.promote_reference(c, acquisition_id, now_text())).result(timeout=30)
+            ctx.write()
+            .submit(lambda c: q.promote_reference(c, acquisition_id, now_text()))
+            .result(timeout=30)
         )
     except q.PromoteError as err:
         raise ApiError(404 if err.reason == "not_found" else 409, str(err)) from err

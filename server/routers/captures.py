@@ -18,7 +18,11 @@ router = APIRouter(prefix="/captures", tags=["captures"], responses=ERROR_RESPON
 
 @router.get("", response_model=CapturePage, summary="List captures in acquisition and sequence order")
 def list_captures(
-    _: CanRead, conn: Reader, acquisition_id: AcquisitionFilterId = None, limit: Limit = 100, offset: Offset = 0
+    _: CanRead,
+    conn: Reader,
+    acquisition_id: AcquisitionFilterId = None,
+    limit: Limit = 100,
+    offset: Offset = 0,
 ) -> CapturePage:
     items, total = q.list_captures(conn, acquisition_id, limit=limit, offset=offset)
     return CapturePage(items=[Capture.from_record(r) for r in items], total=total, limit=limit, offset=offset)

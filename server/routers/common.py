@@ -100,7 +100,9 @@ def stock_feature(rec: dict[str, Any]) -> StockFeature:
         fitness=rec.get("fitness"),
         inliers=rec.get("inliers"),
     )
-    return StockFeature(type="Feature", id=rec["id"], geometry=point(rec.get("lon"), rec.get("lat")), properties=props)
+    return StockFeature(
+        type="Feature", id=rec["id"], geometry=point(rec.get("lon"), rec.get("lat")), properties=props
+    )
 
 
 def unmatched_feature(rec: dict[str, Any], crs: str | None) -> StockFeature:

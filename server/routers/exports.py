@@ -19,10 +19,13 @@ from server.routers.rows import collection
 
 router = APIRouter(prefix="/exports", tags=["exports"], responses=ERROR_RESPONSES)
 
-_CSV: dict[int | str, dict[str, Any]] = {200: {"description": "CSV, one header line.", "content": {"text/csv": {"schema": {"type": "string"}}}}}
+_CSV: dict[int | str, dict[str, Any]] = {
+    200: {"description": "CSV, one header line.", "content": {"text/csv": {"schema": {"type": "string"}}}}
+}
 ExportRow = Annotated[str | None, Query(max_length=64, description="Only this row's stocks.")]
 ExportAcq = Annotated[
-    int | None, Query(ge=1, le=MAX_ID, description="Observations of this acquisition (default: each stock's latest).")
+    int | None,
+    Query(ge=1, le=MAX_ID, description="Observations of this acquisition (default: each stock's latest)."),
 ]
 
 
@@ -49,7 +52,9 @@ STOCK_COLUMNS = [
 ]  # fmt: skip
 
 
-@router.get("/stocks.csv", response_class=Response, response_model=None, responses=_CSV, summary="Stocks as CSV")
+@router.get(
+    "/stocks.csv", response_class=Response, response_model=None, responses=_CSV, summary="Stocks as CSV"
+)
 def stocks_csv(_: CanRead, conn: Reader, row: ExportRow = None, acquisition_id: ExportAcq = None) -> Response:
     _check(conn, acquisition_id)
     body = collection(conn, row=row, acquisition_id=acquisition_id)
@@ -65,7 +70,11 @@ CAPTURE_COLUMNS = [n for n in Capture.model_fields if n not in ("sunshine", "tem
 
 
 @router.get(
-    "/captures.csv", response_class=Response, response_model=None, responses=_CSV, summary="An acquisition's captures as CSV"
+    "/captures.csv",
+    response_class=Response,
+    response_model=None,
+    responses=_CSV,
+    summary="An acquisition's captures as CSV",
 )
 def captures_csv(
     _: CanRead,

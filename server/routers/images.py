@@ -94,7 +94,11 @@ def get_thumbnail(
     rec = _downloaded(conn, image_id)
     path = ctx.data_file(rec["path"])
     st = path.stat()
-    key = f"{image_id}-{rec['sha256'][:16]}" if rec.get("sha256") else f"{image_id}-m{st.st_mtime_ns}-{st.st_size}"
+    key = (
+        f"{image_id}-{rec['sha256'][:16]}"
+        if rec.get("sha256")
+        else f"{image_id}-m{st.st_mtime_ns}-{st.st_size}"
+    )
     try:
         thumb = thumbnail(path, ctx.thumbnail_dir, key=key, size=size)
     except ThumbnailError as err:

@@ -21,7 +21,12 @@ CONTENT_TYPE = "text/plain; version=0.0.4; charset=utf-8"
     "/metrics",
     response_class=PlainTextResponse,
     response_model=None,
-    responses={200: {"description": "Prometheus text format.", "content": {"text/plain": {"schema": {"type": "string"}}}}},
+    responses={
+        200: {
+            "description": "Prometheus text format.",
+            "content": {"text/plain": {"schema": {"type": "string"}}},
+        }
+    },
     summary="Prometheus metrics",
 )
 def metrics(_: CanRead, ctx: Ctx, conn: Reader, request: Request) -> PlainTextResponse:

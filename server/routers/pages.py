@@ -22,9 +22,11 @@ MEDIA_TYPES = {
     ".svg": "image/svg+xml",
     ".png": "image/png",
 }
-ASSETS: dict[str, Path] = {
-    p.name: p for p in sorted(STATIC.iterdir()) if p.is_file() and p.suffix in MEDIA_TYPES
-} if STATIC.is_dir() else {}
+ASSETS: dict[str, Path] = (
+    {p.name: p for p in sorted(STATIC.iterdir()) if p.is_file() and p.suffix in MEDIA_TYPES}
+    if STATIC.is_dir()
+    else {}
+)
 
 router = APIRouter(include_in_schema=False)
 

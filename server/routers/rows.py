@@ -30,7 +30,9 @@ def get_row(_: CanRead, conn: Reader, row: RowName) -> RowFeature:
     return _row_feature(rec)
 
 
-@router.get("/{row}/stocks", response_model=StockCollection, summary="A row's stocks (GeoJSON FeatureCollection)")
+@router.get(
+    "/{row}/stocks", response_model=StockCollection, summary="A row's stocks (GeoJSON FeatureCollection)"
+)
 def row_stocks(
     _: CanRead,
     conn: Reader,

@@ -28,8 +28,17 @@ from server.routers.common import now_text
 logger = logging.getLogger(__name__)
 router = APIRouter(tags=["status"], responses=ERROR_RESPONSES)
 
-QUALITY_NAMES = {0: "no fix", 1: "GPS", 2: "DGPS", 3: "PPS", 4: "RTK fixed", 5: "RTK float", 6: "dead reckoning",
-                 7: "manual", 8: "simulation"}
+QUALITY_NAMES = {
+    0: "no fix",
+    1: "GPS",
+    2: "DGPS",
+    3: "PPS",
+    4: "RTK fixed",
+    5: "RTK float",
+    6: "dead reckoning",
+    7: "manual",
+    8: "simulation",
+}
 
 
 @router.get("/status", response_model=Status, summary="Daemon, GNSS, camera, disk and capture count")
@@ -90,7 +99,10 @@ def _gnss(reply: dict[str, Any] | None, conn: sqlite3.Connection, ctx: ServerCon
         fix = q.latest_fix(conn) or {}
         age = _age(fix.get("recv_wall"))
         s_lat, s_lon = _float(fix.get("sigma_lat_m")), _float(fix.get("sigma_lon_m"))
-        fix = {**fix, "sigma_h_m": (s_lat**2 + s_lon**2) ** 0.5 if s_lat is not None and s_lon is not None else None}
+        fix = {
+            **fix,
+            "sigma_h_m": (s_lat**2 + s_lon**2) ** 0.5 if s_lat is not None and s_lon is not None else None,
+        }
     quality = _int(fix.get("quality"))
     light: Light
     if quality is None:
@@ -171,4 +183,8 @@ def _float(v: Any) -> float | None:
 
 
 def _str(v: Any) -> str | None:
-    return v if isinstance(v, str) else (str(v) if isinstance(v, int | float) and not isinstance(v, bool) else None)
+    return (
+        v
+        if isinstance(v, str)
+        else (str(v) if isinstance(v, int | float) and not isinstance(v, bool) else None)
+    )

@@ -31,7 +31,9 @@ def list_stocks(
     records, total = q.list_stocks(
         conn, row=row, status=status, acquisition_id=acquisition_id, limit=limit, offset=offset
     )
-    return StockCollection(type="FeatureCollection", features=[stock_feature(r) for r in records], total=total)
+    return StockCollection(
+        type="FeatureCollection", features=[stock_feature(r) for r in records], total=total
+    )
 
 
 @router.get("/{stock_id}", response_model=StockFeature, summary="One stock (GeoJSON Feature)")

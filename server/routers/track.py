@@ -25,17 +25,22 @@ def get_track(
         Literal["auto", "fixes", "captures"],
         Query(description="fixes: every GNSS fix; captures: trigger positions; auto: fixes if any."),
     ] = "auto",
-    max_points: Annotated[int, Query(ge=2, le=100_000, description="Thin evenly to at most this many.")] = 5000,
+    max_points: Annotated[
+        int, Query(ge=2, le=100_000, description="Thin evenly to at most this many.")
+    ] = 5000,
 ) -> TrackFeature:
     if q.get_acquisition(conn, acquisition_id) is None:
         raise not_found("acquisition", acquisition_id)
     used: Literal["fixes", "captures"] = "captures" if source == "captures" else "fixes"
-    points = q.track_fixes(conn, acquisition_id) if used == "fixes" else q.track_captures(conn, acquisition_id)
+    points = (
+        q.track_fixes(conn, acquisition_id) if used == "fixes" else q.track_captures(conn, acquisition_id)
+    )
     if source == "auto" and not points:
         used, points = "captures", q.track_captures(conn, acquisition_id)
     kept = _thin(points, max_points)
     coords = [
-        [float(p["lon"]), float(p["lat"])] + ([float(p["alt"])] if p.get("alt") is not None else []) for p in kept
+        [float(p["lon"]), float(p["lat"])] + ([float(p["alt"])] if p.get("alt") is not None else [])
+        for p in kept
     ]
     qualities = [int(p["quality"]) for p in points if p.get("quality") is not None]
     props = TrackProperties(

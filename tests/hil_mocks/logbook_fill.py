@@ -105,7 +105,14 @@ def insert(conn: sqlite3.Connection, table: str, record: dict[str, Any]) -> int:
 
 
 def add_acquisition(
-    conn: sqlite3.Connection, *, row: str | None, role: str, state: str, started: dt.datetime, grade: str, seconds: float
+    conn: sqlite3.Connection,
+    *,
+    row: str | None,
+    role: str,
+    state: str,
+    started: dt.datetime,
+    grade: str,
+    seconds: float,
 ) -> tuple[int, str]:
     acq_uuid = str(uuid.uuid4())
     closed = state == "closed"
@@ -206,7 +213,14 @@ def add_capture(
 
 
 def add_fixes(
-    conn: sqlite3.Connection, acq_id: int, t0: dt.datetime, seconds: float, *, speed: float, quality: int, rate_hz: float = 10
+    conn: sqlite3.Connection,
+    acq_id: int,
+    t0: dt.datetime,
+    seconds: float,
+    *,
+    speed: float,
+    quality: int,
+    rate_hz: float = 10,
 ) -> None:
     fixes = []
     for i in range(int(seconds * rate_hz) + 1):
@@ -239,7 +253,9 @@ def add_fixes(
         insert(conn, "gnss_fixes", fix)
 
 
-def add_job(conn: sqlite3.Connection, acq_id: int, created: dt.datetime, *, done_stages: int, running: bool) -> int:
+def add_job(
+    conn: sqlite3.Connection, acq_id: int, created: dt.datetime, *, done_stages: int, running: bool
+) -> int:
     n = len(STAGES)
     state = "running" if running else ("done" if done_stages == n else "queued")
     current = STAGES[min(done_stages, n - 1)]
@@ -294,7 +310,9 @@ def fill(
 
     Everything is written in one transaction of the logbook's writer thread.
     """
-    return lb.submit(lambda conn: _fill(conn, data_dir, row=row, stocks=stocks, captures=captures, start=start)).result()
+    return lb.submit(
+        lambda conn: _fill(conn, data_dir, row=row, stocks=stocks, captures=captures, start=start)
+    ).result()
 
 
 def _fill(
@@ -336,14 +354,26 @@ def _fill(
             if last_target:
                 pending = ids["NIR"]
     other_id, _ = add_acquisition(
-        conn, row="2", role="target", state="closed", started=start - dt.timedelta(days=3), grade="dgps", seconds=20
+        conn,
+        row="2",
+        role="target",
+        state="closed",
+        started=start - dt.timedelta(days=3),
+        grade="dgps",
+        seconds=20,
     )
 
     insert(
         conn,
         "rows",
-        {"name": row, "reference_acquisition_id": ref_id, "origin_x": ORIGIN[0], "origin_y": ORIGIN[1], "crs": CRS,
-         "created_at": iso(start + dt.timedelta(minutes=10))},
+        {
+            "name": row,
+            "reference_acquisition_id": ref_id,
+            "origin_x": ORIGIN[0],
+            "origin_y": ORIGIN[1],
+            "crs": CRS,
+            "created_at": iso(start + dt.timedelta(minutes=10)),
+        },
     )
 
     stock_ids: list[int] = []
@@ -354,9 +384,19 @@ def _fill(
             insert(
                 conn,
                 "stocks",
-                {"row": row, "ordinal": i, "x": x, "y": y, "z": 431.6, "lat": lat, "lon": lon,
-                 "height_m": 1.1 + 0.01 * i, "created_acquisition_id": ref_id,
-                 "created_at": iso(start + dt.timedelta(minutes=10)), "status": "active"},
+                {
+                    "row": row,
+                    "ordinal": i,
+                    "x": x,
+                    "y": y,
+                    "z": 431.6,
+                    "lat": lat,
+                    "lon": lon,
+                    "height_m": 1.1 + 0.01 * i,
+                    "created_acquisition_id": ref_id,
+                    "created_at": iso(start + dt.timedelta(minutes=10)),
+                    "status": "active",
+                },
             )
         )
     missing = stock_ids[-1]
@@ -369,27 +409,53 @@ def _fill(
             seen = not (acq_id == tgt_id and sid == missing)
             transform = [1, 0, 0, jitter, 0, 1, 0, -jitter, 0, 0, 1, 0, 0, 0, 0, 1]
             observations.append(
-                {"acquisition_id": acq_id, "stock_id": sid, "target_index": i if seen else None,
-                 "status": "matched" if seen else "missing", "x": x + jitter if seen else None,
-                 "y": y - jitter if seen else None, "z": 431.6 if seen else None,
-                 "transform": json.dumps(transform) if seen else None, "fitness": 0.9 if seen else None,
-                 "inlier_rmse": 0.006 if seen else None, "inliers": 4000 + i if seen else None,
-                 "residual_m": 0.01 + 0.001 * i if seen and acq_id == tgt_id else (0.0 if seen else None),
-                 "ndvi": round(base_ndvi + 0.01 * (i % 5), 3) if seen else None,
-                 "ndre": round(base_ndvi / 2, 3) if seen else None,
-                 "reflectance": json.dumps({"GRE": 0.08, "RED": 0.05, "REG": 0.2, "NIR": 0.4}) if seen else None}
+                {
+                    "acquisition_id": acq_id,
+                    "stock_id": sid,
+                    "target_index": i if seen else None,
+                    "status": "matched" if seen else "missing",
+                    "x": x + jitter if seen else None,
+                    "y": y - jitter if seen else None,
+                    "z": 431.6 if seen else None,
+                    "transform": json.dumps(transform) if seen else None,
+                    "fitness": 0.9 if seen else None,
+                    "inlier_rmse": 0.006 if seen else None,
+                    "inliers": 4000 + i if seen else None,
+                    "residual_m": 0.01 + 0.001 * i if seen and acq_id == tgt_id else (0.0 if seen else None),
+                    "ndvi": round(base_ndvi + 0.01 * (i % 5), 3) if seen else None,
+                    "ndre": round(base_ndvi / 2, 3) if seen else None,
+                    "reflectance": json.dumps({"GRE": 0.08, "RED": 0.05, "REG": 0.2, "NIR": 0.4})
+                    if seen
+                    else None,
+                }
             )
     x, y = along(0.5 + stocks * 1.0 + 0.5, 1.5)  # a young stock the reference did not have
     observations.append(
-        {"acquisition_id": tgt_id, "stock_id": None, "target_index": stocks, "status": "new", "x": x, "y": y,
-         "z": 431.5, "transform": None, "fitness": 0.7, "inlier_rmse": 0.008, "inliers": 900, "residual_m": None,
-         "ndvi": 0.41, "ndre": 0.2, "reflectance": None}
+        {
+            "acquisition_id": tgt_id,
+            "stock_id": None,
+            "target_index": stocks,
+            "status": "new",
+            "x": x,
+            "y": y,
+            "z": 431.5,
+            "transform": None,
+            "fitness": 0.7,
+            "inlier_rmse": 0.008,
+            "inliers": 900,
+            "residual_m": None,
+            "ndvi": 0.41,
+            "ndre": 0.2,
+            "reflectance": None,
+        }
     )
     for obs in observations:
         insert(conn, "stock_observations", obs)
 
     job_ids = [
-        add_job(conn, ref_id, start + dt.timedelta(seconds=seconds + 6), done_stages=len(STAGES), running=False),
+        add_job(
+            conn, ref_id, start + dt.timedelta(seconds=seconds + 6), done_stages=len(STAGES), running=False
+        ),
         add_job(conn, tgt_id, later + dt.timedelta(seconds=seconds + 6), done_stages=5, running=True),
     ]
     return Filled(
@@ -450,8 +516,15 @@ class RecordingDaemon:
                 "role": self.role,
                 "captures": self.captures,
                 "camera": {"connected": True, "temperatures": [41.0, 42.5]},
-                "gnss": {"quality": 4, "sats": 21, "hdop": 0.6, "lat": 46.78, "lon": 6.64, "sigma_h_m": 0.02,
-                         "age_s": 0.05},
+                "gnss": {
+                    "quality": 4,
+                    "sats": 21,
+                    "hdop": 0.6,
+                    "lat": 46.78,
+                    "lon": 6.64,
+                    "sigma_h_m": 0.02,
+                    "age_s": 0.05,
+                },
             }
 
     def start(self, row: str | None, role: str) -> dict[str, Any]:
@@ -464,7 +537,13 @@ class RecordingDaemon:
                     conn, row=row, role=role, state="recording", started=started, grade="rtk", seconds=0
                 )
             ).result()
-            self.state, self.acquisition_id, self.row, self.role, self.captures = "recording", acq_id, row, role, 0
+            self.state, self.acquisition_id, self.row, self.role, self.captures = (
+                "recording",
+                acq_id,
+                row,
+                role,
+                0,
+            )
             self._stop.clear()
             self._thread = threading.Thread(target=self._record, args=(acq_id, acq_uuid), daemon=True)
             self._thread.start()
@@ -481,7 +560,9 @@ class RecordingDaemon:
         with self._lock:
             now = iso(dt.datetime.now(dt.UTC))
             assert self.acquisition_id is not None
-            self.lb.update("acquisitions", self.acquisition_id, {"state": "closed", "stopped_at": now, "closed_at": now})
+            self.lb.update(
+                "acquisitions", self.acquisition_id, {"state": "closed", "stopped_at": now, "closed_at": now}
+            )
             self.lb.flush()
             self.state = "idle"
         reply = self.status()
@@ -498,9 +579,14 @@ class RecordingDaemon:
         # pacing the simulated tractor, not waiting for a result: Event.wait doubles as the stop signal
         while not self._stop.wait(self.interval_s):
             when, s = dt.datetime.now(dt.UTC), seq * self.speed * self.interval_s
+
             # committed before the next trigger, as the real daemon does
-            def one(conn: sqlite3.Connection, seq: int = seq, when: dt.datetime = when, s: float = s) -> object:
-                return add_capture(conn, self.data_dir, acq_id, acq_uuid, seq, when, s=s, quality=4, bands=("RGB",))
+            def one(
+                conn: sqlite3.Connection, seq: int = seq, when: dt.datetime = when, s: float = s
+            ) -> object:
+                return add_capture(
+                    conn, self.data_dir, acq_id, acq_uuid, seq, when, s=s, quality=4, bands=("RGB",)
+                )
 
             self.lb.submit(one).result()
             seq += 1

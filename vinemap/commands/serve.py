@@ -86,7 +86,10 @@ def serve(host: str | None, port: int | None) -> None:
         control_socket=effective.capture.socket,
     )
     scheme = "https" if "ssl_certfile" in options else "http"
-    click.echo(f"vinemap server on {scheme}://{settings.host}:{settings.port}/ ({len(settings.tokens)} tokens)", err=True)
+    click.echo(
+        f"vinemap server on {scheme}://{settings.host}:{settings.port}/ ({len(settings.tokens)} tokens)",
+        err=True,
+    )
     uvicorn.run(app, **options)
 
 
@@ -112,7 +115,9 @@ def append_token(path: Path, tok: Token) -> None:
         data = tomllib.loads(new)
         settings = ServerSettings.model_validate(data.get("server", {}))
     except Exception as err:  # TOMLDecodeError or ValidationError: the file keeps its old content
-        raise click.ClickException(f"{path}: adding the token would break the file ({err}); add it by hand") from err
+        raise click.ClickException(
+            f"{path}: adding the token would break the file ({err}); add it by hand"
+        ) from err
     if tok.sha256 not in {t.sha256 for t in settings.tokens}:
         raise click.ClickException(f"{path}: the token did not land in server.tokens; add it by hand")
     mode = path.stat().st_mode & 0o777 if path.exists() else 0o600
@@ -128,7 +133,9 @@ def append_token(path: Path, tok: Token) -> None:
 
 
 @token.command("create")
-@click.option("--role", type=click.Choice(["driver", "office", "admin"]), required=True, help="What it may do.")
+@click.option(
+    "--role", type=click.Choice(["driver", "office", "admin"]), required=True, help="What it may do."
+)
 @click.option("--name", default=None, help="Who holds it (default: the role).")
 @click.option(
     "--config-file",
