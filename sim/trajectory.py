@@ -70,7 +70,7 @@ class Trajectory:
     v: np.ndarray  # (M,) speed, m/s
     xyz: np.ndarray  # (M, 3) absolute camera mount point (no vibration)
     a_world_tractor: np.ndarray  # (M, 3, 3) tractor frame (columns forward, left, up) in world
-    along: np.ndarray  # (M,) along-row coordinate of the camera
+    along: np.ndarray  # (M,) along-row coordinate of the mount point (monotonic in the driving direction)
     stops_at: list[tuple[float, float]]  # (t_start, t_end) of each stop inside the row
     _vib: np.ndarray  # (6 axes, 3 sinusoids, [amplitude, frequency, phase])
 
@@ -204,6 +204,11 @@ def plan_drive(world: World, row_name: str, params: DriveParams | None = None) -
                     ss.append(s)
                     vs.append(0.0)
                 stops_at.append((t0, t))
+            if k == len(targets) - 1:
+                t += DT
+                ts.append(t)
+                ss.append(s)
+                vs.append(0.0)
             k += 1
             continue
         s += v * DT
@@ -227,9 +232,6 @@ def plan_drive(world: World, row_name: str, params: DriveParams | None = None) -
     n = row.normal
     lateral = p.side * (p.distance_m + wander)
     xy = row.start[None] + along[:, None] * u[None] + lateral[:, None] * n[None]
-    # the real travelled distance of the mount point (wander included)
-    seg = np.linalg.norm(np.diff(xy, axis=0), axis=1)
-    s_path = np.concatenate([[0.0], np.cumsum(seg)])
     # heading from the path's shape (not from motion, which is undefined at standstill)
     dlat: np.ndarray = p.side * p.wander_m * sum(2 * math.pi * f * np.cos(2 * math.pi * f * s_arr + ph)
                                      for f, ph in zip(wf, wp, strict=True)) / 2
@@ -253,6 +255,11 @@ def plan_drive(world: World, row_name: str, params: DriveParams | None = None) -
     u3 = np.cross(f3, l3)
     a = np.stack([f3, l3, u3], axis=2)  # columns forward, left, up
     mount = np.stack([xy[:, 0], xy[:, 1], zg], axis=1) + p.height_m * u3
+    # the real horizontal distance travelled by the mount point (wander and attitude included)
+    seg = np.linalg.norm(np.diff(mount[:, :2], axis=0), axis=1)
+    s_path = np.concatenate([[0.0], np.cumsum(seg)])
+    along = (mount[:, :2] - row.start[None]) @ u
+    along = np.maximum.accumulate(along) if not p.reverse else np.minimum.accumulate(along)
     vib = np.empty((6, 3, 3))
     for axis in range(6):
         amp = math.radians(p.vibration_deg) if axis < 3 else p.vibration_mm / 1000.0

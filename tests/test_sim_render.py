@@ -1,0 +1,171 @@
+"""The renderer: view-consistent textures (SIFT matches across frames), camera model, bands, radiometry."""
+
+from __future__ import annotations
+
+import base64
+import io
+import json
+import math
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import tifffile
+
+from sim import geometry as G
+from sim.acquire import make_renderer, plan_pass, render_capture, render_pass
+from sim.metadata import read_xmp, unpack_irradiance
+from sim.render import Intrinsics, Pose
+from sim.world import WorldParams, generate_world
+
+
+def _k_dist(camera: dict) -> tuple[np.ndarray, np.ndarray]:
+    """OpenCV K and distortion from a camera.json (COLMAP pixel convention there)."""
+    fx, fy, cx, cy, k1, k2, p1, p2 = camera["params"]
+    return np.array([[fx, 0, cx - 0.5], [0, fy, cy - 0.5], [0, 0, 1.0]]), np.array([k1, k2, p1, p2])
+
+
+def test_sift_features_match_between_consecutive_frames(tmp_path: Path) -> None:
+    """Textures live on the surfaces: SIFT matches between frames 0.5 m apart agree with the true poses."""
+    world = generate_world(WorldParams(seed=4, rows=2, length_m=2.0))
+    acq = render_pass(world, "1", "reference", 1, tmp_path / "acq", width=640, height=480)
+    truth = json.loads((acq / "truth.json").read_text())
+    K, dist = _k_dist(json.loads((acq / "camera.json").read_text()))
+    cams = truth["cameras"]
+    assert len(cams) >= 5
+    sift = cv2.SIFT_create()
+    feats = [sift.detectAndCompute(cv2.imread(str(acq / "images" / c["name"]), cv2.IMREAD_GRAYSCALE), None)
+             for c in cams]
+    matcher = cv2.BFMatcher()
+    for i in range(len(cams) - 1):
+        (ka, da), (kb, db) = feats[i], feats[i + 1]
+        good = [m for m, n in matcher.knnMatch(da, db, k=2) if m.distance < 0.8 * n.distance]
+        pa = np.float32([ka[m.queryIdx].pt for m in good])
+        pb = np.float32([kb[m.trainIdx].pt for m in good])
+        _, inl = cv2.findFundamentalMat(pa, pb, cv2.FM_RANSAC, 1.0, 0.999)
+        inl = inl.ravel().astype(bool)
+        assert inl.sum() >= 150, f"pair {i}: only {inl.sum()} RANSAC inliers of {len(good)} matches"
+        # and they are the *right* matches: on the epipolar lines of the true relative pose
+        ra, rb = np.array(cams[i]["R_world_to_cam"]), np.array(cams[i + 1]["R_world_to_cam"])
+        r = rb @ ra.T
+        t = rb @ (np.array(cams[i]["center"]) - np.array(cams[i + 1]["center"]))
+        e = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]]) @ r
+        xa = cv2.undistortPoints(pa[inl].reshape(-1, 1, 2), K, dist).reshape(-1, 2)
+        xb = cv2.undistortPoints(pb[inl].reshape(-1, 1, 2), K, dist).reshape(-1, 2)
+        xa = np.c_[xa, np.ones(len(xa))]
+        xb = np.c_[xb, np.ones(len(xb))]
+        lines = xa @ e.T
+        err_px = np.abs(np.sum(xb * lines, axis=1)) / np.hypot(lines[:, 0], lines[:, 1]) * K[0, 0]
+        assert np.mean(err_px < 1.5) > 0.9 and np.median(err_px) < 0.6, f"pair {i}: {np.median(err_px):.2f} px"
+
+
+def test_intrinsics_json_projection_and_rays_agree_with_opencv() -> None:
+    intr = Intrinsics.from_hfov(320, 240, 70.0, (-0.035, 0.012, 0.0002, -0.0001), principal_offset=(1.2, -0.7))
+    assert abs(intr.hfov_deg - 70.0) < 1e-9
+    back = Intrinsics.from_json(json.loads(json.dumps(intr.to_json())))
+    assert (back.width, back.height, back.model) == (320, 240, "OPENCV")
+    assert np.allclose([back.fx, back.fy, back.cx, back.cy, *back.dist],
+                       [intr.fx, intr.fy, intr.cx, intr.cy, *intr.dist], atol=1e-6)
+    assert intr.to_json()["params"][2] == pytest.approx(intr.cx + 0.5, abs=1e-6)  # COLMAP pixel convention
+    rng = np.random.default_rng(0)
+    pts = np.c_[rng.uniform(-1, 1, (200, 2)), rng.uniform(1, 4, 200)]
+    uv = intr.project(pts)
+    ref, _ = cv2.projectPoints(pts, np.zeros(3), np.zeros(3), intr.K, np.array(intr.dist))
+    assert np.abs(uv - ref.reshape(-1, 2)).max() < 1e-9
+    rays = intr.ray_directions().astype(np.float64)  # every pixel's ray projects back onto that pixel
+    grid = np.stack(np.meshgrid(np.arange(320), np.arange(240)), -1).reshape(-1, 2)
+    assert np.abs(intr.project(rays) - grid).max() < 1e-3
+    with pytest.raises(ValueError):
+        Intrinsics.from_json({"model": "FISHEYE", "width": 3, "height": 3, "params": [1]})
+
+
+@pytest.fixture(scope="module")
+def small_plan():
+    world = generate_world(WorldParams(seed=6, rows=2, length_m=3.0))
+    plan = plan_pass(world, "1", "reference", 2, width=320, height=240)
+    return plan, make_renderer(plan)
+
+
+def test_bands_are_plausible_reflectances(small_plan) -> None:
+    plan, renderer = small_plan
+    t = float(plan.times[len(plan.times) // 2])
+    light = plan.light(t)
+    out = renderer.render(Pose(*plan.drive.pose(t)), plan.intrinsics, light=light)
+    mat = out["material"]
+    refl = {b: v / light.horizontal for b, v in out["bands"].items()}  # what a sunshine-normalised band gives
+    ndvi = (refl["NIR"] - refl["RED"]) / np.maximum(refl["NIR"] + refl["RED"], 1e-6)
+    leaf, bark = mat == G.LEAF, np.isin(mat, (G.BARK, G.YOUNG_BARK))
+    assert leaf.sum() > 200 and bark.sum() > 200 and (mat == G.GROUND).sum() > 2000
+    assert np.median(ndvi[leaf]) > 0.6
+    assert np.median(ndvi[bark]) < 0.4
+    assert np.median(refl["NIR"][leaf]) > 2 * np.median(refl["NIR"][bark])  # leaves bright, bark dark in NIR
+    assert np.median(refl["RED"][leaf]) < np.median(refl["RED"][bark])
+    assert out["ids"][bark].min() > 0 and out["ids"][~bark].max() == 0  # ids = the woody stock parts only
+    assert np.isinf(out["depth"][mat == 0]).all() and np.isfinite(out["depth"][mat > 0]).all()
+
+
+def test_band_files_carry_what_recovers_reflectance(small_plan) -> None:
+    """Invert SEQ-AN-01 with the file's own tags and the sunshine irradiance: the renderer's reflectance."""
+    plan, renderer = small_plan
+    cap = render_capture(plan, renderer, 3)
+    record = cap["record"]["capture"]
+    frame = cap["frame"]
+    e_h = plan.light(float(plan.times[3])).horizontal
+    for band in ("RED", "NIR"):
+        data = cap["files"][record["bands"][band]]
+        xmp = read_xmp(data)
+        a, b, c = (float(v) for v in xmp["SensorModel"].split(","))
+        with tifffile.TiffFile(io.BytesIO(data)) as tf:
+            dn = tf.pages[0].asarray().astype(np.float64)
+            exif = tf.pages[0].tags["ExifTag"].value
+        exposure = exif["ExposureTime"][0] / exif["ExposureTime"][1]
+        fnum = exif["FNumber"][0] / exif["FNumber"][1]
+        radiance = fnum**2 * (dn - b) / (a * exposure * exif["ISOSpeedRatings"] + c)
+        irr = record["irradiance"][band]
+        # the sunshine sensor's raw counts say the same irradiance
+        rec = unpack_irradiance(base64.b64decode(xmp["IrradianceList"]))[-1]
+        cal = [row.split(",") for row in xmp["IrradianceCalibrationMeasurement"].split(";")]
+        per_unit = next(float(r[2]) for r in cal if int(r[0]) == rec[3])
+        assert abs(rec[1] / per_unit / irr - 1) < 0.02
+        refl = math.pi * radiance / irr
+        expect = frame["bands"][band] / e_h
+        flat = cv2.GaussianBlur(expect.astype(np.float32), (0, 0), 0.5) > 0.05
+        ratio = refl[flat] / (cv2.GaussianBlur(expect.astype(np.float32), (0, 0), 0.5)[flat])
+        assert abs(np.median(ratio) - 1.0) < 0.03, band
+
+
+def surface_distance(points: np.ndarray, stock) -> np.ndarray:
+    """Distance of points outside the woody surface of ``stock`` (negative inside), from its skeleton."""
+    best = np.full(len(points), np.inf)
+    for line, rad in stock.skeleton():
+        for a, b, ra, rb in zip(line[:-1], line[1:], rad[:-1], rad[1:], strict=True):
+            ab = b - a
+            t = np.clip(((points - a) @ ab) / (ab @ ab), 0, 1)
+            d = np.linalg.norm(points - (a + t[:, None] * ab), axis=1) - (ra + (rb - ra) * t)
+            best = np.minimum(best, d)
+    return best
+
+
+def test_rolling_shutter_exposes_each_row_at_its_own_pose(small_plan) -> None:
+    plan, renderer = small_plan
+    intr = plan.intrinsics
+    t = float(plan.times[len(plan.times) // 2])
+    h = intr.height
+    rows = [Pose(*plan.drive.pose(t + (v / (h - 1) - 0.5) * 0.1)) for v in range(h)]
+    out = renderer.render(rows[h // 2], intr, light=plan.light(t), row_poses=rows)
+    ids, depth = out["ids"], out["depth"]
+    vs, us = np.nonzero(ids)
+    cam = intr.ray_directions().reshape(h, intr.width, 3)[vs, us] * depth[vs, us, None]
+    own = np.array([rows[v].center + rows[v].R_world_to_cam.T @ x for v, x in zip(vs, cam, strict=True)])
+    mid = np.array([rows[h // 2].center + rows[h // 2].R_world_to_cam.T @ x for x in cam])
+    err_own = np.zeros(len(vs))
+    err_mid = np.zeros(len(vs))
+    for sid in np.unique(ids[ids > 0]):
+        sel = ids[vs, us] == sid
+        stock = plan.world.stock(int(sid))
+        err_own[sel] = surface_distance(own[sel], stock)
+        err_mid[sel] = np.abs(surface_distance(mid[sel], stock))
+    assert err_own.max() < 0.002  # every row is exact at its own time: no stock pixel off its stock
+    far = np.abs(vs - h // 2) > h // 3
+    assert far.sum() > 50 and np.percentile(err_mid[far], 90) > 0.01  # the frame's pose alone is not
