@@ -9,11 +9,16 @@ so the same driver code reads a real receiver and this one. Options, all optiona
 
 ``realtime=1`` (default) paces epochs on the host's monotonic clock, as a receiver does; ``realtime=0``
 hands out the next epoch on every read, as fast as it is read (replays, benchmarks).
+
+``sim://gnss?scenario=PATH[&rate=&talker=&sats=&hdop=&realtime=]`` takes the trajectory, error model and
+clock from a ``sim.scenario`` file (the synthetic vineyard's drive): its epochs run on the wall clock, so
+a port opened, or reopened, at any moment starts at the epoch of now.
 """
 
 from __future__ import annotations
 
 import datetime as dt
+import math
 import threading
 import time
 import urllib.parse
@@ -27,8 +32,9 @@ from sim.gnss_errors import ErrorModel, metric, rtk
 
 _OPTIONS = {
     "rate", "speed", "heading", "lat", "lon", "alt", "errors", "seed", "bias", "walk", "dgps", "dropouts",
-    "start", "talker", "realtime", "sats", "hdop", "length",
+    "start", "talker", "realtime", "sats", "hdop", "length", "scenario",
 }  # fmt: skip
+_SCENARIO_OPTIONS = {"scenario", "rate", "talker", "sats", "hdop", "realtime"}
 
 
 def receiver_from_url(url: str) -> tuple[VirtualReceiver, bool]:
@@ -40,6 +46,8 @@ def receiver_from_url(url: str) -> tuple[VirtualReceiver, bool]:
     unknown = set(q) - _OPTIONS
     if unknown:
         raise ValueError(f"unknown sim://gnss option(s): {', '.join(sorted(unknown))}")
+    if "scenario" in q:
+        return _scenario_receiver(q), q.get("realtime", "1") != "0"
     seed = int(q.get("seed", "0"))
     dropouts = _dropouts(q.get("dropouts", ""))
     kind = q.get("errors", "rtk")
@@ -68,6 +76,23 @@ def receiver_from_url(url: str) -> tuple[VirtualReceiver, bool]:
         talker=q.get("talker", "GN"), sats=int(q.get("sats", "14")), hdop=float(q.get("hdop", "0.7")),
     )  # fmt: skip
     return receiver, q.get("realtime", "1") != "0"
+
+
+def _scenario_receiver(q: dict[str, str]) -> VirtualReceiver:
+    clash = set(q) - _SCENARIO_OPTIONS
+    if clash:
+        raise ValueError(f"sim://gnss?scenario= takes its trajectory and errors from the scenario: drop "
+                         f"{', '.join(sorted(clash))}")
+    from sim.scenario import Scenario  # here only: it pulls in the synthetic vineyard
+
+    return Scenario.load(q["scenario"]).receiver(
+        rate_hz=float(q["rate"]) if "rate" in q else None, talker=q.get("talker", "GN"),
+        sats=int(q.get("sats", "14")), hdop=float(q.get("hdop", "0.7")),
+    )  # fmt: skip
+
+
+def _on_wall_clock(url: str) -> bool:
+    return "scenario" in urllib.parse.parse_qs(urllib.parse.urlsplit(url).query)
 
 
 def _dropouts(spec: str) -> list[tuple[float, float]]:
@@ -99,6 +124,11 @@ class Serial(SerialBase):
         self._receiver, self._realtime = receiver_from_url(str(self._port))
         self._t0 = time.monotonic()
         self._next = 0
+        if _on_wall_clock(str(self._port)):
+            # epoch k is due at receiver.start + k / rate on the wall clock: start at the epoch of now
+            late = (dt.datetime.now(dt.UTC) - self._receiver.start).total_seconds()
+            self._t0 -= late
+            self._next = math.ceil(late * self._receiver.rate_hz - 1e-9)
         self._buf.clear()
         self.is_open: bool = True
 

@@ -78,6 +78,8 @@ HOST_DATA_OPS = {
 }
 
 ImageSource = Callable[[int, datetime], dict[str, bytes]]
+# Told (capture index as given to the image source, {band: file name}) once a capture's files are stored.
+FilesListener = Callable[[int, dict[str, str]], None]
 R = ptp.ResponseCode
 
 # -- device properties: (code, datatype, writable, default, form, range-or-enum, description) ---------------
@@ -326,6 +328,7 @@ class _PendingCapture:
     files: dict[str, bytes]
     due: float
     store_full: bool = False
+    index: int = -1  # the image source's seq_index
 
 
 def _usb_error(code: int) -> USBError:
@@ -359,6 +362,7 @@ class VirtualSequoia:
         layout: UsbLayout | None = None,
         sunshine_source: Callable[[datetime], Sequence[int]] | None = None,
         name: str | None = None,
+        files_listener: FilesListener | None = None,
     ) -> None:
         if capture_latency_s < 0:
             raise ValueError("capture_latency_s must be >= 0")
@@ -373,6 +377,7 @@ class VirtualSequoia:
         self.layout = layout or UsbLayout()
         self.folder_size = folder_size
         self.sunshine_source = sunshine_source
+        self.files_listener = files_listener
         self.info = device_info(serial, geotag=geotag)
         self._info_bytes = self.info.encode()
         self._raw = _raw_descriptors(self.layout, ("Parrot", MODEL, serial))
@@ -971,7 +976,7 @@ class VirtualSequoia:
         if sum(len(b) for b in files.values()) > st.free:
             return R.StoreFull, (), None
         self.captures += 1
-        self._pending.append(_PendingCapture(tid, st, when, files, due))
+        self._pending.append(_PendingCapture(tid, st, when, files, due, index=self.captures - 1))
         return R.OK, (), None
 
     def _advance(self) -> None:
@@ -989,6 +994,7 @@ class VirtualSequoia:
             date = ptp.format_datetime(cap.when)
             number = cap.storage.counter
             cap.storage.counter += 1
+            names: dict[str, str] = {}
             for band, blob in cap.files.items():
                 ext, fmt = (
                     ("JPG", ptp.ObjectFormat.EXIF_JPEG) if band == "RGB" else ("TIF", ptp.ObjectFormat.TIFF)
@@ -996,7 +1002,13 @@ class VirtualSequoia:
                 name = f"IMG_{stamp}_{number:04d}_{band}.{ext}"
                 obj = self._add_object(cap.storage, folder, fmt, name, blob, date)
                 self._queue_event(ptp.EventCode.ObjectAdded, cap.tid, obj.handle)
+                names[band] = name
             self._queue_event(ptp.EventCode.CaptureComplete, cap.tid)
+            if self.files_listener is not None:
+                try:
+                    self.files_listener(cap.index, names)
+                except Exception:  # a listener's bug must not break the camera
+                    logger.exception("virtual Sequoia: files listener failed for capture %d", cap.index)
 
     def _add_object(self, st: _Storage, parent: int, fmt: int, name: str, blob: bytes, date: str) -> _Object:
         obj = _Object(
@@ -1352,13 +1364,14 @@ def from_url(url: str) -> VirtualSequoia:
     ``latency`` in seconds per capture, ``mbps`` in MB/s of bulk-IN (0: instant), ``start`` an ISO camera
     clock, ``source`` an image source by import path. With ``id`` the camera is kept under that name, so
     a later open (a reconnect, another process part) finds the same files; without it each call makes a
-    fresh camera.
+    fresh camera. ``scenario=PATH`` (instead of ``source``) films a ``sim.scenario`` drive of the
+    synthetic vineyard, with its sunshine and truth records (``sim.scenario.make_camera``).
     """
     parts = urlsplit(url)
     if parts.scheme != "sim" or parts.netloc != "sequoia":
         raise ValueError(f"not a virtual Sequoia URL: {url!r}")
     q = dict(parse_qsl(parts.query, keep_blank_values=True))
-    known = {"id", "latency", "mbps", "serial", "geotag", "sd", "folder_size", "start", "source"}
+    known = {"id", "latency", "mbps", "serial", "geotag", "sd", "folder_size", "start", "source", "scenario"}
     unknown = set(q) - known
     if unknown:
         raise ValueError(f"{url!r}: unknown parameters {sorted(unknown)} (known: {sorted(known)})")
@@ -1379,6 +1392,12 @@ def from_url(url: str) -> VirtualSequoia:
             kwargs["start_time"] = datetime.fromisoformat(q["start"].replace("Z", "+00:00")).astimezone(UTC)
     except ValueError as err:
         raise ValueError(f"{url!r}: {err}") from err
+    if q.get("scenario"):
+        if q.get("source"):
+            raise ValueError(f"{url!r}: scenario and source are exclusive")
+        # by name: the scenario module pulls in the renderer, needed only here
+        make_camera = importlib.import_module("sim.scenario").make_camera
+        return make_camera(q["scenario"], name=name, **kwargs)  # type: ignore[no-any-return]
     if q.get("source"):
         kwargs["image_source"] = _load_callable(q["source"])
     return VirtualSequoia(name=name, **kwargs)
