@@ -30,7 +30,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from processing.register_assign import FRAGMENT, MERGED, AssignParams, Element, assign
+from processing.register_assign import FRAGMENT, MERGED, AssignParams, Element, assign, candidate_tables
 from processing.register_field import DeformationField
 from processing.register_icp import IcpResult, refine
 from processing.register_stocks import (
@@ -99,8 +99,7 @@ def register_stocks(
     with threadpool_limits(limits=1, user_api="blas"):
         ref, tgt = _sides(reference, target)
         if method == "global":
-            elements = assign(tgt, ref, params)
-            fits = [refine(tgt, ref, e) for e in elements]
+            elements, fits = _global(tgt, ref, params or AssignParams())
         else:
             from processing.register_paper import paper_assign
 
@@ -113,6 +112,33 @@ def register_stocks(
         len(result["unmatched_reference"]), result["seconds"],
     )  # fmt: skip
     return result
+
+
+def _global(tgt: Side, ref: Side, params: AssignParams) -> tuple[list[Element], list[IcpResult]]:
+    """Assign, align each element by ICP, refuse those ICP does not confirm, and assign again without them.
+
+    A young stock planted where an old one died can look enough like it to be assigned; ICP then covers
+    only part of the old stock. Refused elements are banned and the (exact) assignment solved again.
+    """
+    tables = candidate_tables(tgt, ref, params)
+    banned: set[tuple[int, int, int]] = set()
+    fitted: dict[tuple[int, int, int], IcpResult] = {}
+    for _ in range(3):
+        elements = assign(tgt, ref, params, banned=banned, tables=tables)
+        for e in elements:
+            if e.key not in fitted:
+                fitted[e.key] = refine(tgt, ref, e)
+        refused = {e.key for e in elements if not _confirmed(fitted[e.key], params)}
+        if not refused:
+            break
+        logger.debug("ICP refused %d assigned elements; assigning again", len(refused))
+        banned |= refused
+    kept = [e for e in elements if _confirmed(fitted[e.key], params)]
+    return kept, [fitted[e.key] for e in kept]
+
+
+def _confirmed(fit: IcpResult, params: AssignParams) -> bool:
+    return fit.fitness >= params.min_fitness and fit.coverage >= params.min_coverage
 
 
 def _sides(reference: list[Stock], target: list[Stock]) -> tuple[Side, Side]:

@@ -32,14 +32,16 @@ SPAN = {SINGLE: (1, 1), MERGED: (1, 2), FRAGMENT: (2, 1)}
 class AssignParams:
     max_along_m: float = 16.0  # GNSS uncertainty bound, along the row
     max_across_m: float = 4.0  # and across it (and vertically)
-    threshold: float = 0.84  # shape similarity at which a match neither gains nor costs
+    threshold: float = 0.80  # shape similarity at which a match neither gains nor costs
     weight: float = 10.0
-    gap: float = 0.3  # per stock skipped inside the chain
+    gap: float = 0.2  # per stock skipped inside the chain
     consistency: float = 5.0  # per metre of change in displacement between consecutive elements...
     tolerance_m: float = 0.15  # ...beyond this much (foot estimates are good to a few cm)
     kind_penalty: float = 1.0  # merged / fragment elements are rare: ask for more evidence
     max_gap: int = 6
     shift_cells: tuple[int, int] = (4, 2)  # shape shift searched, cells along x and z
+    min_fitness: float = 0.3  # ICP must then find this share of the target stock's points on the reference...
+    min_coverage: float = 0.55  # ...and reach this share of the reference stock's points, or no match
 
 
 @dataclass(frozen=True)
@@ -49,6 +51,10 @@ class Element:
     references: tuple[int, ...]
     displacement: np.ndarray  # (3,) row frame, reference - target
     similarity: float
+
+    @property
+    def key(self) -> tuple[int, int, int]:
+        return (self.kind, self.targets[-1], self.references[-1])
 
 
 def shape_scores(a: np.ndarray, b: np.ndarray, shift_cells: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
@@ -109,13 +115,27 @@ def candidate_tables(
     return tables
 
 
-def assign(tgt: Side, ref: Side, p: AssignParams | None = None) -> list[Element]:
-    """The best chain of elements (see the module doc), in row order."""
+def assign(
+    tgt: Side,
+    ref: Side,
+    p: AssignParams | None = None,
+    *,
+    banned: set[tuple[int, int, int]] = frozenset(),  # type: ignore[assignment]
+    tables: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] | None = None,
+) -> list[Element]:
+    """The best chain of elements (see the module doc), in row order.
+
+    ``banned``: (kind, last target, last reference) of elements refused after ICP (see ``Element.key``).
+    """
     p = p or AssignParams()
     nt, nr = len(tgt.stocks), len(ref.stocks)
     if nt == 0 or nr == 0:
         return []
-    tables = candidate_tables(tgt, ref, p)
+    tables = tables or candidate_tables(tgt, ref, p)
+    if banned:
+        tables = {kind: (score.copy(), disp, sim) for kind, (score, disp, sim) in tables.items()}
+        for kind, i, j in banned:
+            tables[kind][0][i, j] = -np.inf
     kinds = list(tables)
     k = p.max_gap + 1
     best = {t: np.full((nt, nr), -np.inf) for t in kinds}

@@ -7,7 +7,7 @@ together with its neighbours (a window along the row), then alone with a tight d
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -16,6 +16,7 @@ from processing.register_stocks import Side
 
 WINDOW_M = 1.2  # neighbours within this distance along the row join the first alignment
 MAX_SOURCE = 500  # points of a target stock in its final ICP
+COVER_M = 0.03  # reference points this close to the moved target count as covered
 
 
 @dataclass(frozen=True)
@@ -24,6 +25,7 @@ class IcpResult:
     fitness: float  # inliers / source points
     inlier_rmse: float  # metres, over the inliers
     inliers: int
+    coverage: float = 1.0  # share of the reference stock's points that the moved target stock reaches
 
 
 def icp(
@@ -69,12 +71,30 @@ def window(side: Side, members: tuple[int, ...], fine: bool) -> np.ndarray:
 
 
 def refine(tgt: Side, ref: Side, e: Element, *, final_dist: float = 0.015) -> IcpResult:
-    """Rigid transform (target row frame -> reference row frame) of one element, and its ICP quality."""
-    init = translation(e.displacement)
+    """Rigid transform (target row frame -> reference row frame) of one element, and its ICP quality.
+
+    Window with neighbours at 8 cm (fixes height and slide), then the stock alone at 4 cm, then at
+    ``final_dist``; the result's fitness, RMSE and inliers are the last stage's.
+    """
     src_win = window(tgt, e.targets, fine=False)
     dst_win = window(ref, e.references, fine=False)
-    coarse = icp(src_win, dst_win, init, 0.08, 15)
+    coarse = icp(src_win, dst_win, translation(e.displacement), 0.08, 15)
     src = np.concatenate([tgt.fine[k] for k in e.targets])
     src = src[:: max(1, len(src) // MAX_SOURCE)]  # the reference side keeps its density
     dst = np.concatenate([ref.fine[k] for k in e.references])
-    return icp(src, dst, coarse.transform, final_dist, 20)
+    mid = icp(src, dst, coarse.transform, 0.04, 15)
+    fit = icp(src, dst, mid.transform, final_dist, 20)
+    return replace(
+        fit, coverage=coverage(src, np.concatenate([ref.coarse[k] for k in e.references]), fit.transform)
+    )
+
+
+def coverage(src: np.ndarray, ref: np.ndarray, transform: np.ndarray, dist: float = COVER_M) -> float:
+    """Share of ``ref`` points within ``dist`` of the moved ``src``: low when a small young stock sits on an old one."""
+    from scipy.spatial import cKDTree
+
+    if len(src) == 0 or len(ref) == 0:
+        return 0.0
+    moved = src @ transform[:3, :3].T + transform[:3, 3]
+    d, _ = cKDTree(moved).query(ref, distance_upper_bound=dist)
+    return float(np.mean(np.isfinite(d)))

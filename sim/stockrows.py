@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 UTM_ORIGIN = (540_000.0, 5_180_000.0, 430.0)  # near Yverdon, UTM 32N; the default row start
+REPLANT = 100_000  # index offset of a young stock planted where an old one died
 
 
 @dataclass(frozen=True)
@@ -170,8 +171,12 @@ def make_world(
     heading_deg: float = 30.0,
     dead_frac: float = 0.1,
     new_frac: float = 0.1,
+    replant_frac: float = 0.0,
 ) -> list[WorldStock]:
-    """A row of ``n_stocks`` slots; some stocks die before the target pass, some are planted after the reference."""
+    """A row of ``n_stocks`` slots; some stocks die before the target pass, some are planted after the reference.
+
+    ``replant_frac`` of the slots have a dead old stock replaced by a young one (two stocks, one per pass).
+    """
     rng = np.random.default_rng(seed)
     gaps = spacing_m + rng.uniform(-spacing_jitter_m, spacing_jitter_m, n_stocks)
     s = np.concatenate([[0.0], np.cumsum(gaps[1:])])
@@ -180,8 +185,10 @@ def make_world(
     across = np.array([-np.sin(h), np.cos(h), 0.0])
     n_dead = round(dead_frac * n_stocks)
     n_new = round(new_frac * n_stocks)
+    n_replant = round(replant_frac * n_stocks)
+    n_both = n_stocks - n_dead - n_new - n_replant
     roles = rng.permutation(
-        np.array(["dead"] * n_dead + ["new"] * n_new + ["both"] * (n_stocks - n_dead - n_new))
+        np.array(["dead"] * n_dead + ["new"] * n_new + ["replant"] * n_replant + ["both"] * n_both)
     )
     stocks = []
     for i in range(n_stocks):
@@ -192,16 +199,20 @@ def make_world(
             + np.array([0.0, 0.0, 0.02 * np.sin(s[i] / 7.0)])
         )
         young = roles[i] == "new"
+        yaw = h + rng.normal(0.0, 0.1)
         stocks.append(
             WorldStock(
                 i,
                 base,
-                h + rng.normal(0.0, 0.1),
+                yaw,
                 random_shape(rng, young),
                 roles[i] != "new",
-                roles[i] != "dead",
+                roles[i] != "dead" and roles[i] != "replant",
             )
         )
+        if roles[i] == "replant":  # the old stock died and a young one was planted in its place
+            young_base = base + rng.normal(0.0, 0.04) * axis
+            stocks.append(WorldStock(REPLANT + i, young_base, yaw, random_shape(rng, True), False, True))
     return stocks
 
 
@@ -271,6 +282,7 @@ def make_pair(
     noise_m: float = 0.002,
     dead_frac: float = 0.1,
     new_frac: float = 0.1,
+    replant_frac: float = 0.0,
     merged_pair: bool = True,
     start_shift: tuple[int, int] = (2, 3),
     end_shift: tuple[int, int] = (3, 1),
@@ -287,14 +299,15 @@ def make_pair(
     """
     rng = np.random.default_rng(seed + 7919 if sample_seed is None else sample_seed)
     stocks = make_world(
-        n_stocks, seed, origin=origin, spacing_m=spacing_m, dead_frac=dead_frac, new_frac=new_frac
-    )
+        n_stocks, seed, origin=origin, spacing_m=spacing_m, dead_frac=dead_frac, new_frac=new_frac,
+        replant_frac=replant_frac,
+    )  # fmt: skip
     axis = stocks[-1].base - stocks[0].base
     axis[2] = 0.0
     axis /= np.linalg.norm(axis)
     view = np.array([axis[1], -axis[0], 0.0])  # camera on the left of the row, looking right
-    ref_stocks = [ws for ws in stocks[start_shift[0] : n_stocks - end_shift[0]] if ws.in_reference]
-    tgt_stocks = [ws for ws in stocks[start_shift[1] : n_stocks - end_shift[1]] if ws.in_target]
+    ref_stocks = [ws for ws in stocks[start_shift[0] : len(stocks) - end_shift[0]] if ws.in_reference]
+    tgt_stocks = [ws for ws in stocks[start_shift[1] : len(stocks) - end_shift[1]] if ws.in_target]
     drift = drift or Drift()
     motion = drift_transforms(tgt_stocks, drift, axis)
     ref_pts = _sample_pass(ref_stocks, [np.eye(4)] * len(ref_stocks), points_per_stock, noise_m, view, rng)
