@@ -110,6 +110,10 @@ def active_acquisition(conn: sqlite3.Connection) -> Record | None:
     )
 
 
+def latest_acquisition(conn: sqlite3.Connection) -> Record | None:
+    return _one(conn, f"{_ACQUISITION_SELECT} ORDER BY a.id DESC LIMIT 1")
+
+
 def promote_reference(conn: sqlite3.Connection, acquisition_id: int, at: str) -> int | None:
     """Make a closed acquisition its row's reference (a ``Logbook.submit`` operation).
 

@@ -152,6 +152,8 @@ class ControlReply(Model):
     acquisition_id: int | None = Field(
         default=None, description="Acquisition being recorded or just stopped."
     )
+    row: str | None = Field(default=None, description="Its row.")
+    captures: int | None = Field(default=None, description="Its captures so far (final after a stop).")
     message: str | None = Field(default=None, description="Daemon message, if any.")
     daemon: dict[str, Any] = Field(description="The daemon's whole reply.")
 
@@ -219,6 +221,9 @@ class Status(Model):
     captures: int = Field(description="Captures in the acquisition being recorded (0 when idle).")
     acquisition: Acquisition | None = Field(default=None, description="Acquisition being recorded, if any.")
     server_time: str = Field(description="Server clock (ISO UTC).")
+    last_acquisition: Acquisition | None = Field(
+        default=None, description="Newest acquisition in the logbook (the row just recorded, once idle)."
+    )
 
 
 # -- captures and images ----------------------------------------------------------------------------------

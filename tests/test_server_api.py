@@ -70,6 +70,7 @@ def test_start_counts_captures_then_stop(client: TestClient, daemon: RecordingDa
     assert r.status_code == 200, r.text
     started = r.json()
     assert started["state"] == "recording" and started["acquisition_id"] is not None
+    assert started["row"] == "7" and started["captures"] == 0
     assert daemon.requests[-1] == {"cmd": "start", "row": "7", "role": "reference"}
 
     status = wait_for(
@@ -89,6 +90,12 @@ def test_start_counts_captures_then_stop(client: TestClient, daemon: RecordingDa
     assert acq["captures"] == daemon.captures >= 3
     after = client.get("/api/v1/status", headers=DRIVER).json()
     assert after["daemon"]["state"] == "idle" and after["captures"] == 0
+    last = after["last_acquisition"]  # what the driver's page shows once the row is done
+    assert (
+        last["id"] == started["acquisition_id"]
+        and last["captures"] == daemon.captures
+        and last["state"] == "closed"
+    )
 
 
 def test_start_without_body_and_bad_body(client: TestClient, daemon: RecordingDaemon) -> None:

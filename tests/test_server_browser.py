@@ -1,7 +1,8 @@
 """The pages in headless Chromium (Debian's chromium + chromium-driver; no browser download) over real HTTP.
 
 Skipped where Chromium is absent (`.ci/run` installs it). Screenshots go to the test's tmp dir, and to
-/work/notes/ when that folder exists (the team's notes beside the checkout).
+/work/notes/ when that folder exists (the team's notes beside the checkout). Here the daemon is the
+recording stand-in; tests/test_server_daemon.py drives the page against the real capture daemon.
 """
 
 from __future__ import annotations
@@ -111,14 +112,14 @@ def test_driver_page_start_count_stop(
         wait.until(counted_up)
         assert counts[0] < counts[-1]  # the page showed the count growing, not only a final value
         assert "green" in lamp("daemon") and not row.is_enabled()
-        save(driver, tmp_path, "driver_page_recording.png")
+        save(driver, tmp_path, "driver_page_standin_recording.png")
 
         button.click()
         wait.until(lambda d: button.text == "Start" and button.is_enabled())
         assert daemon.state == "idle"
         shown = int(driver.find_element(By.ID, "captures").text)
         assert shown == 0 and row.is_enabled()
-        shot = save(driver, tmp_path, "driver_page.png")
+        shot = save(driver, tmp_path, "driver_page_standin.png")
         assert shot.stat().st_size > 10_000
 
     conn = sqlite3.connect(env.logbook_path)

@@ -106,10 +106,18 @@ def promote(
 
 
 def _reply(reply: dict[str, Any]) -> ControlReply:
-    acq = reply.get("acquisition_id")
+    nested = reply.get("acquisition")
+    acq = nested if isinstance(nested, dict) else {**reply, "id": reply.get("acquisition_id")}
+    row, message = acq.get("row"), reply.get("message")
     return ControlReply(
         state=str(reply.get("state") or "unknown"),
-        acquisition_id=acq if isinstance(acq, int) and not isinstance(acq, bool) else None,
-        message=reply.get("message") if isinstance(reply.get("message"), str) else None,
+        acquisition_id=_int(acq.get("id")),
+        row=row if isinstance(row, str) else None,
+        captures=_int(acq.get("captures")),
+        message=message if isinstance(message, str) else None,
         daemon=reply,
     )
+
+
+def _int(value: Any) -> int | None:
+    return value if isinstance(value, int) and not isinstance(value, bool) and abs(value) < 2**63 else None

@@ -1,18 +1,21 @@
 """GET /api/v1/status: what the driver's page shows, from the capture daemon and the logbook.
 
-The daemon's status reply is read tolerantly, since it is another process's JSON. Keys used when present:
-``state``, ``message``, ``acquisition_id``, ``row``, ``role``, ``camera`` (``{"connected", "temperatures"}``)
-or ``camera_connected``, and ``gnss`` (``{"quality", "sats", "hdop", "lat", "lon", "sigma_h_m", "age_s"}``).
-What the daemon does not say comes from the logbook: the newest fix, the active acquisition and its
-capture count, the newest capture's temperatures. An unreachable daemon is a state, not an error.
+The daemon's status reply is another process's JSON, read tolerantly (``_read_reply``). Keys used:
+``state``, ``message``; the acquisition as ``acquisition: {id, row, role, captures}`` (capture/daemon.py)
+or flat ``acquisition_id``/``row``/``role``; ``camera: {connected, temperatures}``; ``gnss: {connected,
+quality, age_s, lat, lon, sats, hdop, sigma_h_m}``. What the daemon does not say comes from the logbook:
+satellites, HDOP and GST sigmas of the newest fix, the acquisition and its capture count, the newest
+capture's temperatures. An unreachable daemon is a state shown on the page, not an error.
 """
 
 from __future__ import annotations
 
 import datetime as dt
+import json
 import logging
 import shutil
 import sqlite3
+from dataclasses import dataclass, field
 from typing import Any
 
 from fastapi import APIRouter
@@ -39,102 +42,132 @@ QUALITY_NAMES = {
     7: "manual",
     8: "simulation",
 }
+IDLE_STATES = ("idle", "error", "unknown")
+
+
+@dataclass
+class _Reply:
+    """The daemon's status reply, typed."""
+
+    reachable: bool
+    state: str
+    message: str | None = None
+    acquisition_id: int | None = None
+    row: str | None = None
+    role: str | None = None
+    captures: int | None = None
+    camera: dict[str, Any] = field(default_factory=dict)
+    gnss: dict[str, Any] | None = None
 
 
 @router.get("/status", response_model=Status, summary="Daemon, GNSS, camera, disk and capture count")
 def get_status(_: CanSeeStatus, ctx: Ctx, conn: Reader) -> Status:
-    reply = _daemon_reply(ctx)
-    daemon = _daemon(reply)
-    acquisition = _acquisition(conn, daemon)
-    if acquisition is not None and daemon.acquisition_id is None and daemon.reachable:
-        daemon.acquisition_id = acquisition.id
+    reply = _read_reply(ctx)
+    acquisition = _acquisition(conn, reply)
+    captures = acquisition.captures if acquisition is not None else (reply.captures or 0)
+    daemon = DaemonStatus(
+        reachable=reply.reachable,
+        state=reply.state,
+        message=reply.message,
+        acquisition_id=reply.acquisition_id
+        if reply.acquisition_id is not None
+        else getattr(acquisition, "id", None),
+        row=reply.row if reply.row is not None else getattr(acquisition, "row", None),
+        role=reply.role if reply.role is not None else getattr(acquisition, "role", None),
+    )
     return Status(
         daemon=daemon,
         gnss=_gnss(reply, conn, ctx),
-        camera=_camera(reply, conn, daemon),
+        camera=_camera(reply, conn),
         disk=_disk(ctx),
-        captures=acquisition.captures if acquisition is not None else 0,
+        captures=captures,
         acquisition=acquisition,
         server_time=now_text(),
+        last_acquisition=_latest(conn),
     )
 
 
-def _daemon_reply(ctx: ServerContext) -> dict[str, Any] | None:
+def _latest(conn: sqlite3.Connection) -> Acquisition | None:
+    rec = q.latest_acquisition(conn)
+    return Acquisition.from_record(rec) if rec is not None else None
+
+
+def _read_reply(ctx: ServerContext) -> _Reply:
     try:
-        return ctx.control(ctx.settings.status_timeout_s).status()
+        raw = ctx.control(ctx.settings.status_timeout_s).status()
     except ControlError as err:
         logger.debug("daemon status: %s", err)
-        return {"_error": str(err)}
-
-
-def _daemon(reply: dict[str, Any] | None) -> DaemonStatus:
-    if reply is None or "_error" in reply:
-        message = reply.get("_error") if reply else None
-        return DaemonStatus(reachable=False, state="unreachable", message=_str(message))
-    return DaemonStatus(
+        return _Reply(reachable=False, state="unreachable", message=str(err))
+    nested = raw.get("acquisition")
+    acq: dict[str, Any] = nested if isinstance(nested, dict) else {}
+    camera = raw.get("camera")
+    gnss = raw.get("gnss")
+    return _Reply(
         reachable=True,
-        state=_str(reply.get("state")) or "unknown",
-        message=_str(reply.get("message") or reply.get("state_message")),
-        acquisition_id=_int(reply.get("acquisition_id")),
-        row=_str(reply.get("row")),
-        role=_str(reply.get("role")),
+        state=_str(raw.get("state")) or "unknown",
+        message=_str(raw.get("message") or raw.get("state_message")),
+        acquisition_id=_int(acq.get("id", raw.get("acquisition_id"))),
+        row=_str(acq.get("row", raw.get("row"))),
+        role=_str(acq.get("role", raw.get("role"))),
+        captures=_int(acq.get("captures", raw.get("captures"))),
+        camera=camera if isinstance(camera, dict) else {"connected": raw.get("camera_connected")},
+        gnss=gnss if isinstance(gnss, dict) else None,
     )
 
 
-def _acquisition(conn: sqlite3.Connection, daemon: DaemonStatus) -> Acquisition | None:
-    if daemon.reachable and daemon.state in ("idle", "error", "unknown"):
+def _acquisition(conn: sqlite3.Connection, reply: _Reply) -> Acquisition | None:
+    """The acquisition being recorded: the daemon's, or while it is unreachable the logbook's open one."""
+    if reply.reachable and reply.state in IDLE_STATES:
         return None
-    rec = q.get_acquisition(conn, daemon.acquisition_id) if daemon.acquisition_id is not None else None
-    if rec is None:
+    rec = q.get_acquisition(conn, reply.acquisition_id) if reply.acquisition_id is not None else None
+    if rec is None and not reply.reachable:
         rec = q.active_acquisition(conn)
     return Acquisition.from_record(rec) if rec is not None else None
 
 
-def _gnss(reply: dict[str, Any] | None, conn: sqlite3.Connection, ctx: ServerContext) -> GnssStatus:
-    live = reply.get("gnss") if reply else None
-    if isinstance(live, dict) and live.get("quality") is not None:
-        fix: dict[str, Any] = live
-        age = _float(live.get("age_s"))
+def _gnss(reply: _Reply, conn: sqlite3.Connection, ctx: ServerContext) -> GnssStatus:
+    stale_s = ctx.settings.gnss_stale_s
+    logged = q.latest_fix(conn) or {}
+    logged_age = _age(logged.get("recv_wall"))
+    s_lat, s_lon = _float(logged.get("sigma_lat_m")), _float(logged.get("sigma_lon_m"))
+    logged_sigma = (s_lat**2 + s_lon**2) ** 0.5 if s_lat is not None and s_lon is not None else None
+    live = reply.gnss
+    if live is not None:
+        # the daemon holds the freshest fix; the logbook adds what its reply leaves out, if recent
+        recent = logged_age is not None and logged_age <= stale_s
+        quality, age = _int(live.get("quality")), _float(live.get("age_s"))
+        sats = _int(live.get("sats", logged.get("sats") if recent else None))
+        hdop = _float(live.get("hdop", logged.get("hdop") if recent else None))
+        sigma = _float(live.get("sigma_h_m", logged_sigma if recent else None))
+        lat, lon = _float(live.get("lat")), _float(live.get("lon"))
+        unplugged = live.get("connected") is False
     else:
-        fix = q.latest_fix(conn) or {}
-        age = _age(fix.get("recv_wall"))
-        s_lat, s_lon = _float(fix.get("sigma_lat_m")), _float(fix.get("sigma_lon_m"))
-        fix = {
-            **fix,
-            "sigma_h_m": (s_lat**2 + s_lon**2) ** 0.5 if s_lat is not None and s_lon is not None else None,
-        }
-    quality = _int(fix.get("quality"))
+        quality, age = _int(logged.get("quality")), logged_age
+        sats, hdop, sigma = _int(logged.get("sats")), _float(logged.get("hdop")), logged_sigma
+        lat, lon = _float(logged.get("lat")), _float(logged.get("lon"))
+        unplugged = False
+    stale = age is not None and age > stale_s
     light: Light
-    if quality is None:
-        light = "grey"
-    elif quality == 0 or (age is not None and age > ctx.settings.gnss_stale_s):
-        light = "red"
+    if unplugged:
+        light, name = "red", "receiver not connected"
+    elif quality is None:
+        light, name = ("red", "no fix yet") if live is not None else ("grey", "unknown")
     else:
-        light = "green" if quality in (4, 5) else "amber"
-    name = QUALITY_NAMES.get(quality, f"quality {quality}") if quality is not None else "unknown"
-    if age is not None and age > ctx.settings.gnss_stale_s:
-        name = f"{name} (stale)"
+        name = QUALITY_NAMES.get(quality, f"quality {quality}") + (" (stale)" if stale else "")
+        light = "red" if quality == 0 or stale else ("green" if quality in (4, 5) else "amber")
     return GnssStatus(
-        quality=quality,
-        quality_name=name,
-        sats=_int(fix.get("sats")),
-        hdop=_float(fix.get("hdop")),
-        lat=_float(fix.get("lat")),
-        lon=_float(fix.get("lon")),
-        sigma_h_m=_float(fix.get("sigma_h_m")),
-        age_s=age,
+        quality=quality, quality_name=name, sats=sats, hdop=hdop, lat=lat, lon=lon, sigma_h_m=sigma, age_s=age,
         light=light,
-    )
+    )  # fmt: skip
 
 
-def _camera(reply: dict[str, Any] | None, conn: sqlite3.Connection, daemon: DaemonStatus) -> CameraStatus:
-    cam = reply.get("camera") if reply else None
-    connected = cam.get("connected") if isinstance(cam, dict) else (reply or {}).get("camera_connected")
-    connected = connected if isinstance(connected, bool) and daemon.reachable else None
-    temps = cam.get("temperatures") if isinstance(cam, dict) else None
+def _camera(reply: _Reply, conn: sqlite3.Connection) -> CameraStatus:
+    connected = reply.camera.get("connected") if reply.reachable else None
+    connected = connected if isinstance(connected, bool) else None
+    temps = reply.camera.get("temperatures")
     if not isinstance(temps, list):
         latest = q.latest_capture(conn)
-        temps = _json_floats(latest.get("temperatures")) if latest else []
+        temps = _json_list(latest.get("temperatures")) if latest else []
     light: Light = "grey" if connected is None else ("green" if connected else "red")
     return CameraStatus(connected=connected, temperatures=[_float(t) for t in temps], light=light)
 
@@ -161,9 +194,7 @@ def _age(wall: Any) -> float | None:
     return max(0.0, (dt.datetime.now(dt.UTC) - t).total_seconds())
 
 
-def _json_floats(text: Any) -> list[Any]:
-    import json
-
+def _json_list(text: Any) -> list[Any]:
     try:
         value = json.loads(text) if isinstance(text, str) else None
     except json.JSONDecodeError:

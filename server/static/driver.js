@@ -27,10 +27,16 @@
     setLight("disk", s.disk.light, VM.bytes(s.disk.free_bytes) + " free");
     const daemonLight = !s.daemon.reachable ? "red"
       : s.daemon.state === "error" ? "red" : s.daemon.state === "recording" ? "green" : "grey";
-    setLight("daemon", daemonLight, s.daemon.state + (s.daemon.message ? " · " + s.daemon.message : ""));
+    const said = s.daemon.message || "";
+    setLight("daemon", daemonLight, said.startsWith(s.daemon.state) ? said : s.daemon.state + (said ? " · " + said : ""));
 
     const recording = ["starting", "recording", "finishing"].includes(state);
     $("captures").textContent = String(s.captures);
+    const prev = s.last_acquisition;
+    $("last").textContent = !recording && prev
+      ? "Last row " + (prev.row ?? "?") + ": " + prev.captures + " captures, " + prev.state
+        + " (" + prev.images_downloaded + "/" + prev.images + " files)"
+      : "";
     button.textContent = recording ? "Stop" : "Start";
     button.className = recording ? "stop" : "start";
     button.disabled = busy || !s.daemon.reachable || state === "finishing" || state === "starting";

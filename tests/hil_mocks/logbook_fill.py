@@ -477,8 +477,8 @@ def _fill(
 class RecordingDaemon:
     """A control-socket handler that records like the daemon: Start, a capture every ``interval_s``, Stop.
 
-    Serve it with ``capture.control.ControlServer(path, daemon)``. Replies carry ``state``,
-    ``acquisition_id``, ``row``, ``role``, ``captures``, ``camera`` and ``gnss`` as the server reads them.
+    Serve it with ``capture.control.ControlServer(path, daemon)``. Replies have the shape of the real
+    daemon's (``state``, ``message``, ``acquisition: {id, row, role, captures}``, ``camera``, ``gnss``).
     """
 
     def __init__(self, lb: Logbook, data_dir: Path, *, interval_s: float = 0.2, speed: float = 1.2) -> None:
@@ -508,24 +508,25 @@ class RecordingDaemon:
         raise ControlError(f"unknown command {cmd!r}")
 
     def status(self) -> dict[str, Any]:
+        """The reply's shape follows capture/daemon.py's ``Daemon.status``."""
         with self._lock:
+            acquisition = None
+            if self.acquisition_id is not None and self.state == "recording":
+                acquisition = {
+                    "id": self.acquisition_id,
+                    "row": self.row,
+                    "role": self.role,
+                    "captures": self.captures,
+                }
             return {
                 "state": self.state,
-                "acquisition_id": self.acquisition_id,
-                "row": self.row,
-                "role": self.role,
-                "captures": self.captures,
-                "camera": {"connected": True, "temperatures": [41.0, 42.5]},
-                "gnss": {
-                    "quality": 4,
-                    "sats": 21,
-                    "hdop": 0.6,
-                    "lat": 46.78,
-                    "lon": 6.64,
-                    "sigma_h_m": 0.02,
-                    "age_s": 0.05,
-                },
-            }
+                "message": f"recording row {self.row}" if self.state == "recording" else "",
+                "acquisition": acquisition,
+                "camera": {"connected": True, "serial": "SIM0001", "error": None},
+                "gnss": {"connected": True, "fix_lost": False, "quality": 4, "age_s": 0.05, "lat": 46.78,
+                         "lon": 6.64, "speed_mps": 1.2, "sats": 21, "hdop": 0.6, "sigma_h_m": 0.02},
+                "disk_free_mb": 50_000.0,
+            }  # fmt: skip
 
     def start(self, row: str | None, role: str) -> dict[str, Any]:
         with self._lock:
@@ -566,7 +567,12 @@ class RecordingDaemon:
             self.lb.flush()
             self.state = "idle"
         reply = self.status()
-        reply["acquisition_id"] = self.acquisition_id
+        reply["acquisition"] = {
+            "id": self.acquisition_id,
+            "row": self.row,
+            "role": self.role,
+            "captures": self.captures,
+        }
         return reply
 
     def close(self) -> None:
