@@ -15,9 +15,11 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 import tempfile
+import time
 from pathlib import Path
 from typing import Any
 
@@ -73,6 +75,7 @@ def summarise(runs: list[dict[str, Any]]) -> dict[str, Any]:
         "residual_p95_m": round(float(np.percentile(res, 95)), 4) if len(res) else None,
         "inlier_rmse_median_m": round(float(np.median(rmse)), 5) if len(rmse) else None,
         "seconds_median": round(float(np.median([r["seconds"] for r in runs])), 3),
+        "cpu_s_median": round(float(np.median([r["cpu_s"] for r in runs])), 3),
     }
 
 
@@ -113,44 +116,57 @@ def large_row(seed: int) -> dict[str, Any]:
     return runs[-1]
 
 
+def run_rows(seeds: range, nominal: bool) -> dict[str, dict[float, list[dict[str, Any]]]]:
+    """Per method and offset, the scores of every row. ``nominal``: the paper's own conditions (same
+    stocks in both passes, same first and last stock, no merged pair), to show the baseline works there."""
+    easy = {
+        "dead_frac": 0.0,
+        "new_frac": 0.0,
+        "merged_pair": False,
+        "start_shift": (0, 0),
+        "end_shift": (0, 0),
+    }
+    per: dict[str, dict[float, list[dict[str, Any]]]] = {"paper": {}, "global": {}}
+    for seed in seeds:
+        for off in OFFSETS:
+            ref, tgt, truth = make_pair(
+                seed, STOCKS[seed % len(STOCKS)], drift=drift_for(seed, off), sample_seed=1000 * seed + int(off * 10),
+                **(easy if nominal else {}),  # type: ignore[arg-type]
+            )  # fmt: skip
+            for method in ("paper", "global"):
+                cpu = time.process_time()
+                result = register(ref.points, ref.stock_id, tgt.points, tgt.stock_id, method=method)  # type: ignore[arg-type]
+                s = score(result, truth)
+                s["seconds"], s["cpu_s"] = result["seconds"], time.process_time() - cpu
+                s["label"] = f"seed {seed} offset {off:g} m"
+                per[method].setdefault(off, []).append(s)
+    return per
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seeds", type=int, default=4)
     ap.add_argument("--quick", action="store_true", help="two seeds, no 200k-point row")
     args = ap.parse_args()
     seeds = range(2 if args.quick else args.seeds)
-    per: dict[str, dict[float, list[dict[str, Any]]]] = {"paper": {}, "global": {}}
-    failures: dict[str, list[str]] = {"paper": [], "global": []}
-    for seed in seeds:
-        for off in OFFSETS:
-            ref, tgt, truth = make_pair(
-                seed,
-                STOCKS[seed % len(STOCKS)],
-                drift=drift_for(seed, off),
-                sample_seed=1000 * seed + int(off * 10),
-            )
-            for method in ("paper", "global"):
-                result = register(ref.points, ref.stock_id, tgt.points, tgt.stock_id, method=method)  # type: ignore[arg-type]
-                s = score(result, truth)
-                s["seconds"] = result["seconds"]
-                per[method].setdefault(off, []).append(s)
-                if s["correct"] < s["n"]:
-                    failures[method].append(
-                        f"seed {seed} offset {off:g} m: {s['n'] - s['correct']} of {s['n']} wrong"
-                    )
+    per = run_rows(seeds, nominal=False)
+    nominal = run_rows(range(2), nominal=True)
     out: dict[str, Any] = {
         "bench": "registration",
         "seeds": len(seeds),
         "stocks": [STOCKS[s % len(STOCKS)] for s in seeds],
+        "loadavg_1m": round(os.getloadavg()[0], 2),  # wall times on a shared machine: see cpu_s too
     }
     for method in ("paper", "global"):
         out[method] = {
             "all": summarise([r for runs in per[method].values() for r in runs]),
             "by_offset_m": {f"{off:g}": summarise(runs) for off, runs in per[method].items()},
-            "wrong": failures[method],
-        }
+            "wrong": [f"{r['label']}: {r['n'] - r['correct']} of {r['n']}" for rs in per[method].values() for r in rs if r["correct"] < r["n"]],
+            "nominal_identity_by_offset_m": {f"{off:g}": summarise(rs)["identity_rate"] for off, rs in nominal[method].items()},
+        }  # fmt: skip
     if not args.quick:
         out["global_200k"] = large_row(7)
+        out["loadavg_1m_end"] = round(os.getloadavg()[0], 2)
     print(json.dumps(out))
 
 

@@ -44,6 +44,7 @@ from processing.register_stocks import (
 )
 
 __all__ = [
+    "AssignParams",
     "DeformationField",
     "RegistrationError",
     "Stock",

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from processing.register import DeformationField, RegistrationError, Stock, register, register_stocks
+from processing.register_assign import AssignParams
 from sim.stockrows import Drift, make_pair
 
 TARGET_KEYS = {
@@ -249,3 +250,30 @@ def test_a_split_stock_is_reported_as_two_fragments() -> None:
     assert {t["match"] for t in parts} == set(truth.reference_ids[victim])
     assert result["unmatched_reference"] == []
     assert all(t["status"] == "matched" for t in result["target"] if t["id"] not in (victim, 9999))
+
+
+def test_a_young_stock_replanted_where_an_old_one_died_is_new() -> None:
+    ref, tgt, truth = make_pair(
+        12, 24, drift=Drift(along_m=5, across_m=1, yaw_deg=1), points_per_stock=600, dead_frac=0.0,
+        new_frac=0.0, replant_frac=0.2, merged_pair=False, start_shift=(0, 0), end_shift=(0, 0),
+    )  # fmt: skip
+    assert len(truth.new) >= 4 and len(truth.missing) >= 4
+    result = register(ref.points, ref.stock_id, tgt.points, tgt.stock_id)
+    by_id = {t["id"]: t for t in result["target"]}
+    assert all(by_id[t]["status"] == "new" for t in truth.new)
+    assert sorted(result["unmatched_reference"]) == truth.missing
+
+
+def test_icp_refuses_what_the_shape_score_let_through() -> None:
+    """With a permissive shape threshold the DP assigns young stocks to the dead ones; ICP coverage refuses."""
+    ref, tgt, truth = make_pair(
+        12, 24, drift=Drift(along_m=5, across_m=1, yaw_deg=1), points_per_stock=600, dead_frac=0.0,
+        new_frac=0.0, replant_frac=0.2, merged_pair=False, start_shift=(0, 0), end_shift=(0, 0),
+    )  # fmt: skip
+    lax = AssignParams(threshold=0.3, min_coverage=0.0, min_fitness=0.0)
+    forced = register(ref.points, ref.stock_id, tgt.points, tgt.stock_id, params=lax)
+    assert all(t["match"] is not None for t in forced["target"] if t["id"] in truth.new)
+    checked = register(ref.points, ref.stock_id, tgt.points, tgt.stock_id, params=AssignParams(threshold=0.3))
+    by_id = {t["id"]: t for t in checked["target"]}
+    assert all(by_id[t]["match"] is None for t in truth.new)
+    assert all(by_id[t]["match"] == refs[0] for t, refs in truth.reference_ids.items() if refs)
