@@ -30,6 +30,11 @@ still past the row end (``drive.lead_out_m``). With ``time_scale`` < 1 a daemon'
 (``standstill_mps``) must be scaled by ``time_scale`` too; its clock-bound settings (minimum interval,
 timeouts) stay in wall seconds.
 
+Rendering happens inside the InitiateCapture, in the process that opened the camera: the driver's
+``capture()`` returns once the five files are rendered (RGB and bands share one ray cast at the render
+size, 1280x960 by default; ``bench/sim_scenario.py`` measures it), so a daemon's capture timeout must
+exceed the render time, and its other threads see the GIL held in bursts while a frame renders.
+
 Truth (``truth`` folder, default ``truth/`` beside the scenario file)
 --------------------------------------------------------------------
 ``pass.json``  the pass as ``sim.acquire`` describes it (``truth.json`` layout, ``cameras`` empty) plus
