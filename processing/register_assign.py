@@ -38,7 +38,8 @@ class AssignParams:
     consistency: float = 5.0  # per metre of change in displacement between consecutive elements...
     tolerance_m: float = 0.15  # ...beyond this much (foot estimates are good to a few cm)
     kind_penalty: float = 1.0  # merged / fragment elements are rare: ask for more evidence
-    max_gap: int = 6
+    max_gap: int = 6  # stocks skipped in a row on one side inside a chain; longer gaps split chains
+    drift_per_m: float = 0.05  # how much the displacement may change per metre across a split
     shift_cells: tuple[int, int] = (4, 2)  # shape shift searched, cells along x and z
     min_fitness: float = 0.3  # ICP must then find this share of the target stock's points on the reference...
     min_coverage: float = 0.55  # ...and reach this share of the reference stock's points, or no match
@@ -125,6 +126,9 @@ def assign(
 ) -> list[Element]:
     """The best chain of elements (see the module doc), in row order.
 
+    Stocks left before and after the best chain are solved again the same way (a gap longer than
+    ``max_gap`` splits a row into chains); a side chain is kept when its displacement at the junction
+    agrees with the main chain's, allowing for drift over the gap.
     ``banned``: (kind, last target, last reference) of elements refused after ICP (see ``Element.key``).
     """
     p = p or AssignParams()
@@ -136,43 +140,85 @@ def assign(
         tables = {kind: (score.copy(), disp, sim) for kind, (score, disp, sim) in tables.items()}
         for kind, i, j in banned:
             tables[kind][0][i, j] = -np.inf
-    kinds = list(tables)
+    return _solve(tables, p, (0, nt), (0, nr), tgt.anchor[:, 0])
+
+
+def _solve(
+    tables: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]],
+    p: AssignParams,
+    rows: tuple[int, int],
+    cols: tuple[int, int],
+    along: np.ndarray,
+) -> list[Element]:
+    chain = _chain(tables, p, rows, cols)
+    if not chain:
+        return []
+    first, last = chain[0], chain[-1]
+    before = _solve(tables, p, (rows[0], first.targets[0]), (cols[0], first.references[0]), along)
+    after = _solve(tables, p, (last.targets[-1] + 1, rows[1]), (last.references[-1] + 1, cols[1]), along)
+
+    def agrees(a: Element, b: Element) -> bool:
+        gap_m = abs(along[b.targets[0]] - along[a.targets[-1]])
+        return bool(np.linalg.norm(a.displacement - b.displacement) <= p.tolerance_m + p.drift_per_m * gap_m)
+
+    before = before if before and agrees(before[-1], first) else []
+    after = after if after and agrees(last, after[0]) else []
+    return before + chain + after
+
+
+def _chain(
+    tables: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]],
+    p: AssignParams,
+    rows: tuple[int, int],
+    cols: tuple[int, int],
+) -> list[Element]:
+    """Exact DP over the target stocks ``rows`` and reference stocks ``cols`` (half-open ranges)."""
+    nt, nr = rows[1] - rows[0], cols[1] - cols[0]
+    if nt <= 0 or nr <= 0:
+        return []
+    sub = {}
+    for t, (score, disp, sim) in tables.items():
+        sc = score[rows[0] : rows[1], cols[0] : cols[1]].copy()
+        sc[: SPAN[t][0] - 1, :] = -np.inf  # an element may not start before the ranges
+        sc[:, : SPAN[t][1] - 1] = -np.inf
+        sub[t] = (sc, disp[rows[0] : rows[1], cols[0] : cols[1]], sim[rows[0] : rows[1], cols[0] : cols[1]])
+    kinds = list(sub)
     k = p.max_gap + 1
     best = {t: np.full((nt, nr), -np.inf) for t in kinds}
     back = {t: np.full((nt, nr, 3), -1, dtype=np.int64) for t in kinds}  # (kind, row, column) of predecessor
     steps = np.arange(k)
-    cols = np.arange(nr)
+    jj = np.arange(nr)
     for i in range(nt):
         for t in kinds:
-            score, disp, _ = tables[t]
+            score, disp, _ = sub[t]
             if not np.isfinite(score[i]).any():
                 continue
             i1 = i - (SPAN[t][0] - 1)  # element's first target stock
-            j1 = cols - (SPAN[t][1] - 1)  # and first reference stock, per column
+            j1 = jj - (SPAN[t][1] - 1)  # and first reference stock, per column
             top = np.zeros(nr)  # starting a chain here costs nothing
             arg = np.full((nr, 3), -1, dtype=np.int64)
-            rows = i1 - 1 - steps
-            rows = rows[rows >= 0]
-            if len(rows):
+            prow = i1 - 1 - steps
+            prow = prow[prow >= 0]
+            if len(prow):
                 pc = j1[None, :] - 1 - steps[:, None]  # (k, nr) predecessor column per skip count b
                 valid = pc >= 0
                 pcc = np.maximum(pc, 0)
                 for tp in kinds:
-                    prev = best[tp][rows[:, None, None], pcc[None, :, :]]  # (a, b, nr)
+                    prev = best[tp][prow[:, None, None], pcc[None, :, :]]  # (a, b, nr)
                     prev = np.where(valid[None], prev, -np.inf)
-                    dprev = tables[tp][1][rows[:, None, None], pcc[None, :, :]]  # (a, b, nr, 3)
+                    dprev = sub[tp][1][prow[:, None, None], pcc[None, :, :]]  # (a, b, nr, 3)
                     jump = np.maximum(
                         np.linalg.norm(dprev - disp[i][None, None], axis=-1) - p.tolerance_m, 0.0
                     )
-                    skipped = (i1 - 1 - rows)[:, None, None] + steps[None, :, None]
+                    skipped = (i1 - 1 - prow)[:, None, None] + steps[None, :, None]
                     val = prev - p.gap * skipped - p.consistency * jump
                     flat = val.reshape(-1, nr)
                     am = np.argmax(flat, axis=0)
-                    v = flat[am, cols]
+                    v = flat[am, jj]
                     better = v > top
                     top = np.where(better, v, top)
                     a_idx, b_idx = np.divmod(am, k)
-                    arg[better] = np.column_stack([np.full(nr, tp), rows[a_idx], pcc[b_idx, cols]])[better]
+                    arg[better] = np.column_stack([np.full(nr, tp), prow[a_idx], pcc[b_idx, jj]])[better]
             best[t][i] = score[i] + top
             back[t][i] = arg
     # the chain's last element: the best score anywhere
@@ -183,12 +229,13 @@ def assign(
     chain = []
     while t >= 0:
         dt, dr = SPAN[t]
-        _, disp, sim = tables[t]
+        _, disp, sim = sub[t]
+        gi, gj = i + rows[0], j + cols[0]
         chain.append(
             Element(
                 t,
-                tuple(range(i - dt + 1, i + 1)),
-                tuple(range(j - dr + 1, j + 1)),
+                tuple(range(gi - dt + 1, gi + 1)),
+                tuple(range(gj - dr + 1, gj + 1)),
                 disp[i, j],
                 float(sim[i, j]),
             )

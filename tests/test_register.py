@@ -277,3 +277,18 @@ def test_icp_refuses_what_the_shape_score_let_through() -> None:
     by_id = {t["id"]: t for t in checked["target"]}
     assert all(by_id[t]["match"] is None for t in truth.new)
     assert all(by_id[t]["match"] == refs[0] for t, refs in truth.reference_ids.items() if refs)
+
+
+def test_a_long_stretch_missing_from_the_target_splits_no_identity() -> None:
+    """9 consecutive stocks lost (more than ``max_gap``): both sides of the hole keep their identities."""
+    ref, tgt, truth = make_pair(
+        13, 30, drift=Drift(along_m=7, across_m=1, yaw_deg=1, bend_m=0.1), points_per_stock=500, dead_frac=0.0,
+        new_frac=0.0, merged_pair=False, start_shift=(0, 0), end_shift=(0, 0),
+    )  # fmt: skip
+    hole = set(range(110, 119))
+    lost = [t for t, refs in truth.reference_ids.items() if set(refs) & hole]
+    keep = ~np.isin(tgt.stock_id, lost)
+    result = register(ref.points, ref.stock_id, tgt.points[keep], tgt.stock_id[keep])
+    assert len(result["target"]) == 21
+    assert all(t["match"] == truth.reference_ids[t["id"]][0] for t in result["target"])
+    assert sorted(result["unmatched_reference"]) == sorted(hole)
