@@ -245,6 +245,11 @@ def test_file_download_whole_and_ranges(client: TestClient, env: Env) -> None:
     assert whole.status_code == 200 and whole.content == data
     assert whole.headers["accept-ranges"] == "bytes" and whole.headers["content-type"] == "image/jpeg"
     assert path.name in whole.headers["content-disposition"]
+    head = client.head(f"/api/v1/images/{image_id}/file", headers=OFFICE)
+    assert (
+        head.status_code == 200 and head.content == b"" and int(head.headers["content-length"]) == len(data)
+    )
+    assert head.headers["etag"] == whole.headers["etag"]
     meta = client.get(f"/api/v1/images/{image_id}", headers=OFFICE).json()
     assert hashlib.sha256(whole.content).hexdigest() == meta["sha256"] and meta["size"] == len(data)
 

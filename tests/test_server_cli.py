@@ -116,3 +116,40 @@ def test_https_with_a_configured_certificate(env: Env, tmp_path: Path) -> None:
             httpx.get(f"{url}/api/v1/health")
         with pytest.raises(httpx.HTTPError):  # and no plain HTTP on that port
             httpx.get(f"http://127.0.0.1:{live.port}/api/v1/health", timeout=5)
+
+
+def test_vinemap_serve_runs_the_app(env: Env, tmp_path: Path) -> None:
+    """The real command in its own process, on loopback, against the filled logbook."""
+    import os
+    import socket
+    import sys
+    import time
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    conf = tmp_path / "vinemap.toml"
+    conf.write_text(
+        f'[logbook]\npath = "{env.logbook_path}"\n[capture]\ndata_dir = "{env.data_dir}"\nsocket = "{env.socket}"\n'
+        f'[server]\nport = {port}\n[[server.tokens]]\nname = "t"\nrole = "office"\nsha256 = "{hash_secret("s")}"\n'
+    )
+    exe = Path(sys.executable).with_name("vinemap")
+    proc = subprocess.Popen([str(exe), "serve"], env={**os.environ, "VINEMAP_CONFIG": str(conf)},
+                            stderr=subprocess.PIPE, text=True)  # fmt: skip
+    try:
+        deadline = time.monotonic() + 60
+        while True:  # the child's readiness cannot be awaited across processes: poll it
+            assert proc.poll() is None, proc.stderr.read() if proc.stderr else ""
+            try:
+                r = httpx.get(
+                    f"http://127.0.0.1:{port}/api/v1/acquisitions", headers={"Authorization": "Bearer s"}
+                )
+                break
+            except httpx.ConnectError:
+                assert time.monotonic() < deadline, "vinemap serve did not come up"
+                time.sleep(0.1)
+        assert r.status_code == 200 and r.json()["total"] == 3
+    finally:
+        proc.terminate()
+        proc.wait(timeout=30)
+    assert proc.returncode in (0, -15)

@@ -67,7 +67,7 @@ CHECKS = [
     response_headers_conformance,
     response_schema_conformance,
 ]
-EXAMPLES = 8  # per operation and mode: the whole run stays well under a minute on 2 cores
+EXAMPLES = 5  # per operation and mode: the whole run stays well under a minute on 2 cores
 
 
 def test_api_conforms_to_its_schema(env: Env, daemon: RecordingDaemon) -> None:

@@ -36,6 +36,7 @@ EXPECTED: dict[tuple[str, str], set[str]] = {
     ("POST", "/api/v1/acquisitions/stop"): CONTROL,
     ("POST", "/api/v1/acquisitions/{acquisition_id}/promote"): ADMIN,
     ("GET", "/metrics"): READ,
+    ("HEAD", "/api/v1/images/{image_id}/file"): READ,
     **{
         ("GET", p): READ
         for p in (
@@ -104,7 +105,7 @@ def test_every_route_needs_a_token(client: TestClient, env: Env) -> None:
             r = client.request(method, url, headers=headers)
             assert r.status_code == 401, (method, url, headers, r.text)
             assert r.headers["www-authenticate"] == "Bearer"
-            assert r.json()["error"]["code"] == "unauthorized"
+            assert method == "HEAD" or r.json()["error"]["code"] == "unauthorized"  # HEAD has no body
     assert client.get("/openapi.json").status_code == 401
     assert client.get("/api/v1/health").status_code == 200
 
@@ -119,7 +120,7 @@ def test_weaker_roles_are_forbidden(client: TestClient, env: Env) -> None:
                 assert r.status_code not in (401, 403), (role, method, url, r.text)
             else:
                 assert r.status_code == 403, (role, method, url, r.text)
-                assert r.json()["error"]["code"] == "forbidden"
+                assert method == "HEAD" or r.json()["error"]["code"] == "forbidden"
                 checked += 1
     assert checked >= 25  # driver on every read, office on start/stop/promote
 

@@ -77,6 +77,19 @@ def get_image_file(
     return DataFileResponse(path, ranges=ranges, media_type=media_type, filename=rec["name"])
 
 
+@router.head(
+    "/{image_id}/file",
+    response_class=Response,
+    response_model=None,
+    responses=_FILE_RESPONSES,
+    summary="The file's size and validators, no body (for resuming downloaders)",
+)
+def head_image_file(
+    who: CanRead, ctx: Ctx, conn: Reader, request: Request, image_id: Annotated[int, id_path("Image")]
+) -> Response:
+    return get_image_file(who, ctx, conn, request, image_id)
+
+
 @router.get(
     "/{image_id}/thumbnail",
     response_class=Response,
