@@ -1,0 +1,424 @@
+"""The whole mission on a machine without hardware.
+
+A synthetic vineyard; a reference pass (RTK-grade GNSS) and, on a later date, a target pass (metric GNSS
+with bias and drift, other light and canopy, a few stocks died or replanted). Each pass is recorded by the
+real capture daemon (``vinemap capture run``, a subprocess) through the virtual Sequoia and the virtual GNSS
+receiver, both fed by ``sim.scenario``; the real worker processes both; the real server serves them. The
+virtual tractor drives slower than a real one (``time_scale``) so the CPU renderer keeps up with the
+triggers: what the daemon sees is otherwise a tractor at 1.3-1.6 m/s.
+
+At the end: where to look (URL, token, report) and how far the result is from the ground truth, measured
+independently of the registration (target stocks are tied to truth stocks through the target's own camera
+poses fitted to the true ones, never through the match being judged).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import datetime as dt
+import json
+import logging
+import os
+import secrets
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+logger = logging.getLogger(__name__)
+
+ROW = "1"
+SPACING_M = 0.5
+Say = Callable[[str], None]
+
+
+@dataclass
+class DemoOptions:
+    out: Path
+    seed: int = 0
+    length_m: float = 12.0
+    width: int = 960
+    height: int = 720
+    port: int = 0  # 0: a free port
+    serve_s: float = 0.0  # keep serving this long at the end (inf: until Ctrl-C)
+    progress: bool = True
+
+
+@dataclass
+class DemoResult:
+    summary: dict[str, Any] = field(default_factory=dict)
+    seconds: dict[str, float] = field(default_factory=dict)
+
+
+def run(opts: DemoOptions, say: Say = print) -> DemoResult:
+    from sim.world import World, WorldParams, generate_world, mutate
+
+    t_all = time.monotonic()
+    result = DemoResult()
+    out = opts.out.resolve()
+    if out.exists():
+        shutil.rmtree(out)
+    out.mkdir(parents=True)
+
+    t0 = time.monotonic()
+    world = generate_world(WorldParams(seed=opts.seed, rows=2, length_m=opts.length_m))
+    ref_world = world.save(out / "sim" / "world-reference.json")
+    tgt_world = mutate(World.load(ref_world), date="2026-07-02", seed=opts.seed + 1).save(out / "sim" / "world-target.json")
+    say(f"synthetic vineyard: {len(world.stocks)} stocks in {len(world.rows)} rows of {opts.length_m:.0f} m -> {out / 'sim'}")
+    token = secrets.token_urlsafe(24)
+    render_s = _render_time(ref_world, opts)
+    result.seconds["setup"] = time.monotonic() - t0
+    say(f"the CPU renderer takes {render_s:.1f} s per capture at {opts.width}x{opts.height}")
+
+    config = out / "vinemap.toml"
+    env = {**os.environ, "VINEMAP_CONFIG": str(config), "PYTHONUNBUFFERED": "1"}
+    scenarios = {}
+    for kind, world_path in (("reference", ref_world), ("target", tgt_world)):
+        t0 = time.monotonic()
+        scenario = _scenario(kind, world_path, opts, render_s, out)
+        scenarios[kind] = scenario
+        _write_config(config, out, scenario, token)
+        say(f"{kind} pass: the virtual tractor drives row {ROW} ({scenario.duration_wall_s:.0f} s at "
+            f"time scale {scenario.time_scale:.2f}); the capture daemon records it")
+        _record_pass(scenario, kind, out, env, opts.progress, say)
+        result.seconds[f"capture_{kind}"] = time.monotonic() - t0
+
+    t0 = time.monotonic()
+    say("processing both acquisitions (detect, sfm, georef, dense, stocks, register, reflectance, publish)")
+    states = _process(out, opts.progress, say)
+    result.seconds["processing"] = time.monotonic() - t0
+    if any(s != "done" for s in states.values()):
+        raise RuntimeError(f"processing failed: {states}; see the jobs table in {out / 'logbook.sqlite'}")
+
+    t0 = time.monotonic()
+    port = opts.port or _free_port()
+    with _serving(env, port) as base:
+        geojson = _get(f"{base}/api/v1/rows/{ROW}/stocks", token)
+        result.seconds["serve"] = time.monotonic() - t0
+        result.summary = evaluate(out, scenarios)
+        result.summary["served_stocks"] = len(geojson.get("features", []))
+        result.seconds["total"] = time.monotonic() - t_all
+        driving = sum(s.duration_s for s in scenarios.values())
+        result.summary["rtf"] = round(result.seconds["processing"] / driving, 3)
+        target_uuid = _acquisition_uuids(out)[-1]
+        report = out / "work" / target_uuid / "publish" / "report.html"
+        say("")
+        say(f"office page: {base}/office   driver page: {base}/driver")
+        say(f"API token (admin): {token}")
+        say(f"target report: {report}")
+        say(f"stocks GeoJSON: {base}/api/v1/rows/{ROW}/stocks (Authorization: Bearer <token>)")
+        s = result.summary
+        say(f"stocks in truth {s['stocks_truth']}, found {s['stocks_found']}, identities correct "
+            f"{100 * s['identity_correct_rate']:.1f} %, residual median {100 * s['residual_median_m']:.1f} cm, "
+            f"p95 {100 * s['residual_p95_m']:.1f} cm, RTF {s['rtf']:.2f}")
+        if opts.serve_s > 0:
+            say(f"serving for {'ever (Ctrl-C to stop)' if opts.serve_s == float('inf') else f'{opts.serve_s:.0f} s'}")
+            with contextlib.suppress(KeyboardInterrupt):
+                threading.Event().wait(None if opts.serve_s == float("inf") else opts.serve_s)
+    result.summary["seconds"] = {k: round(v, 1) for k, v in result.seconds.items()}
+    return result
+
+
+# -- set-up ---------------------------------------------------------------------------------------------
+def _render_time(world: Path, opts: DemoOptions) -> float:
+    """Seconds one capture takes to render here (scene built first, then one timed frame)."""
+    from sim.scenario import Scenario
+
+    sc = Scenario.new(world, ROW, "reference", seed=opts.seed, width=opts.width, height=opts.height)
+    renderer = sc.renderer()
+    plan = sc.plan()
+    t = plan.trajectory.duration_s * 0.5 if hasattr(plan, "trajectory") else 5.0
+    pose = sc.pose(t)
+    t0 = time.monotonic()
+    renderer.render(pose, plan.intrinsics)
+    return time.monotonic() - t0
+
+
+def _scenario(kind: str, world: Path, opts: DemoOptions, render_s: float, out: Path) -> Any:
+    from sim.acquire import DEFAULTS
+    from sim.scenario import Scenario, write_calibration
+
+    cruise = float(DEFAULTS[kind]["cruise_mps"])
+    # a trigger every SPACING_M must leave the camera ~2.5 renders of time (encoding, bands, margin)
+    scale = min(1.0, SPACING_M / (cruise * 2.5 * max(render_s, 0.05) * 1.15))
+    seed = opts.seed * 10 + (1 if kind == "target" else 0)
+    sc = Scenario.new(world, ROW, kind, seed=seed, start_in_s=20.0, width=opts.width, height=opts.height,
+                      time_scale=scale, truth=f"truth-{kind}")
+    sc.save(out / "sim" / f"scenario-{kind}.json")
+    write_calibration(sc, out / "sim" / "camera.json")
+    return sc
+
+
+def _write_config(path: Path, out: Path, scenario: Any, token: str) -> None:
+    import hashlib
+
+    from vinemap.commands.serve import _toml_str
+
+    scale = scenario.time_scale
+    text = f"""# written by vinemap demo
+root = {_toml_str(str(out))}
+
+[gnss]
+port = {_toml_str(scenario.gnss_url())}
+
+[camera]
+url = {_toml_str(scenario.camera_url())}
+timeout_s = 120.0
+
+[capture]
+trigger_distance_m = {SPACING_M}
+standstill_mps = {0.15 * scale:.4f}
+min_interval_s = 0.2
+capture_timeout_s = 120.0
+socket = {_toml_str(str(out / "capture.sock"))}
+
+[processing]
+camera = {_toml_str(str(out / "sim" / "camera.json"))}
+poll_s = 0.5
+
+[server]
+host = "127.0.0.1"
+
+[[server.tokens]]
+name = "demo"
+role = "admin"
+sha256 = "{hashlib.sha256(token.encode()).hexdigest()}"
+"""
+    path.write_text(text)
+
+
+# -- capture ----------------------------------------------------------------------------------------------
+def _record_pass(scenario: Any, kind: str, out: Path, env: dict[str, str], progress: bool, say: Say) -> None:
+    from capture.control import ControlClient, ControlError
+
+    log = (out / f"capture-{kind}.log").open("w")
+    daemon = subprocess.Popen([sys.executable, "-m", "vinemap", "-v", "capture", "run"], env=env,
+                              stdout=log, stderr=subprocess.STDOUT)
+    client = ControlClient(out / "capture.sock", timeout=30.0)
+    try:
+        _wait(lambda: _ready(client), 120.0, f"the capture daemon did not come up (see {log.name})", daemon)
+        client.start(row=ROW, role=kind)
+        end = scenario.end_time
+        with _bar(progress, f"{kind} captures") as bar:
+            while dt.datetime.now(dt.UTC) < end + dt.timedelta(seconds=1.0):
+                if daemon.poll() is not None:
+                    raise RuntimeError(f"the capture daemon exited ({daemon.returncode}); see {log.name}")
+                status = client.status()
+                acq = status.get("acquisition") or {}
+                bar(acq.get("captures", 0), status.get("status", ""))
+                time.sleep(0.5)  # a display refresh, not a wait for an event
+        client.request("stop", wait_s=300.0)
+        _wait(lambda: (client.status().get("state") == "idle"), 300.0, "the daemon did not close the acquisition", daemon)
+        status = client.status()
+        say(f"  {kind}: {(status.get('last_acquisition') or status.get('acquisition') or {}).get('captures', '?')} captures recorded")
+    except ControlError as err:
+        raise RuntimeError(f"capture daemon: {err} (see {out / log.name})") from err
+    finally:
+        daemon.send_signal(signal.SIGTERM)
+        try:
+            daemon.wait(30)
+        except subprocess.TimeoutExpired:
+            daemon.kill()
+        log.close()
+
+
+def _ready(client: Any) -> bool:
+    from capture.control import ControlError
+
+    try:
+        return client.status().get("state") == "idle"
+    except ControlError:
+        return False
+
+
+# -- processing and serving ---------------------------------------------------------------------------
+def _process(out: Path, progress: bool, say: Say) -> dict[int, str]:
+    from logbook import open_database
+    from processing.cluster import process_pending
+    from processing.worker import WorkerConfig
+    from vinemap import config as cfg
+
+    c = cfg.load()
+    wc = WorkerConfig(logbook=c.logbook.path, data_dir=c.capture.data_dir, settings=c.processing)
+    states: dict[int, str] = {}
+    done = threading.Event()
+
+    def work() -> None:
+        try:
+            states.update(process_pending(wc, on_job=lambda j, s: None))
+        finally:
+            done.set()
+
+    threading.Thread(target=work, name="demo-worker", daemon=True).start()
+    with _bar(progress, "processing") as bar:
+        while not done.wait(0.5):
+            db = open_database(c.logbook.path, readonly=True)
+            rows = db.execute("SELECT id, stage, progress, message FROM jobs ORDER BY id").fetchall()
+            db.conn.close()
+            if rows:
+                total = sum((r[2] or 0.0) for r in rows) / len(rows)
+                running = [r for r in rows if r[1]]
+                msg = f"job {running[-1][0]} {running[-1][3] or ''}" if running else ""
+                bar(int(total * 100), msg[:60])
+    return states
+
+
+@contextlib.contextmanager
+def _serving(env: dict[str, str], port: int) -> Iterator[str]:
+    log_path = Path(env["VINEMAP_CONFIG"]).parent / "server.log"
+    with log_path.open("w") as log:
+        server = subprocess.Popen([sys.executable, "-m", "vinemap", "serve", "--port", str(port)], env=env,
+                                  stdout=log, stderr=subprocess.STDOUT)
+        base = f"http://127.0.0.1:{port}"
+        try:
+            _wait(lambda: _healthy(base), 60.0, f"the server did not come up (see {log_path})", server)
+            yield base
+        finally:
+            server.send_signal(signal.SIGTERM)
+            try:
+                server.wait(20)
+            except subprocess.TimeoutExpired:
+                server.kill()
+
+
+def _healthy(base: str) -> bool:
+    import httpx
+
+    try:
+        return httpx.get(f"{base}/api/v1/health", timeout=2.0).status_code == 200
+    except httpx.HTTPError:
+        return False
+
+
+def _get(url: str, token: str) -> dict[str, Any]:
+    import httpx
+
+    r = httpx.get(url, headers={"Authorization": f"Bearer {token}"}, timeout=30.0)
+    r.raise_for_status()
+    return r.json()
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _wait(cond: Callable[[], bool], timeout: float, message: str, proc: subprocess.Popen | None = None) -> None:
+    deadline = time.monotonic() + timeout
+    while not cond():
+        if proc is not None and proc.poll() is not None:
+            raise RuntimeError(f"{message}: process exited with {proc.returncode}")
+        if time.monotonic() > deadline:
+            raise RuntimeError(message)
+        time.sleep(0.2)  # polling another process's state: there is no event to wait on
+
+
+@contextlib.contextmanager
+def _bar(enabled: bool, desc: str) -> Iterator[Callable[[int, str], None]]:
+    from tqdm import tqdm
+
+    with tqdm(desc=desc, disable=not enabled, unit="", file=sys.stderr, dynamic_ncols=True) as bar:
+
+        def update(n: int, msg: str) -> None:
+            bar.n = n
+            bar.set_postfix_str(msg, refresh=False)
+            bar.refresh()
+
+        yield update
+
+
+def _acquisition_uuids(out: Path) -> list[str]:
+    from logbook import open_database
+
+    db = open_database(out / "logbook.sqlite", readonly=True)
+    try:
+        return [r[0] for r in db.execute("SELECT uuid FROM acquisitions ORDER BY id")]
+    finally:
+        db.conn.close()
+
+
+# -- evaluation against the ground truth -----------------------------------------------------------------
+def evaluate(out: Path, scenarios: dict[str, Any]) -> dict[str, Any]:
+    """Identity and position of the target's stocks against the truth of the synthetic vineyard."""
+    from logbook import open_database
+    from processing import recon_eval as ev
+
+    db = open_database(out / "logbook.sqlite", readonly=True)
+    acqs = {r["role"]: dict(r) for r in db.execute("SELECT * FROM acquisitions ORDER BY id")}
+    truth = {}
+    for kind, sc in scenarios.items():
+        world = ev.load_world(sc.world_path)
+        stocks = ev.truth_stocks(world, ROW)
+        records = _truth_records(sc)
+        centres = np.array([r["center"] for r in records.values()])
+        facing = ev.lane_direction(stocks, centres)
+        truth[kind] = (stocks, ev.truth_centroids(stocks, facing), records)
+    # each pass's stocks tied to truth stocks through its own camera poses (fitted to the true ones)
+    tied = {kind: _tie(out, acqs[kind]["uuid"], *truth[kind]) for kind in ("reference", "target")}
+    obs = [dict(r) for r in db.execute(
+        "SELECT o.*, s.ordinal FROM stock_observations o LEFT JOIN stocks s ON s.id=o.stock_id "
+        "WHERE o.acquisition_id=? AND o.target_index IS NOT NULL", (acqs["target"]["id"],))]
+    db.conn.close()
+    ref_truth = tied["reference"]  # reference stock index (ordinal) -> truth id
+    tgt_truth = tied["target"]
+    ref_truth_ids = set(ref_truth.values())
+    correct = judged = 0
+    residuals = []
+    centroids = truth["target"][1]
+    for o in obs:
+        t_id = tgt_truth.get(o["target_index"])
+        if t_id is None:
+            continue  # a target stock no truth stock explains (a fragment, a false stock)
+        judged += 1
+        if o["status"] == "matched" and o["ordinal"] is not None:
+            ok = ref_truth.get(o["ordinal"]) == t_id
+        else:
+            ok = t_id not in ref_truth_ids  # "new" is right only for a stock the reference never had
+        correct += ok
+        if o["status"] == "matched" and ok and o["x"] is not None:
+            residuals.append(float(np.linalg.norm(np.array([o["x"], o["y"], o["z"]]) - centroids.visible[t_id])))
+    visible = {i for r in truth["target"][2].values() for i in r.get("visible", [])}
+    res = np.array(residuals) if residuals else np.array([np.nan])
+    return {
+        "stocks_truth": len([s for s in truth["target"][0] if s.id in visible]),
+        "stocks_found": len(obs),
+        "identity_correct_rate": round(correct / judged, 4) if judged else 0.0,
+        "identities_judged": judged,
+        "residual_median_m": round(float(np.nanmedian(res)), 4),
+        "residual_p95_m": round(float(np.nanpercentile(res, 95)), 4),
+    }
+
+
+def _truth_records(sc: Any) -> dict[str, dict[str, Any]]:
+    from sim.scenario import read_truth
+
+    return {r["rgb"]: r for r in read_truth(sc.truth_path) if r.get("rgb")}
+
+
+def _tie(out: Path, uuid: str, stocks: list, centroids: Any, records: dict[str, dict[str, Any]]) -> dict[int, int]:
+    """Stock index of a pass -> truth stock id: its centroids moved by the rigid fit of the pass's camera
+    centres onto the true ones, then matched one-to-one to the truth's visible centroids (within 25 cm)."""
+    from processing import recon_eval as ev
+
+    work = out / "work" / uuid
+    cams = json.loads((work / "georef" / "cameras.json").read_text())["cameras"]
+    pairs = [(c["center"], records[c["name"]]["center"]) for c in cams if c.get("center") and c["name"] in records]
+    src, dst = (np.array(x, float) for x in zip(*pairs, strict=True))
+    R, t = ev.rigid_fit(src, dst)
+    stocks_json = json.loads((work / "stocks" / "stocks.json").read_text())
+    preds = []
+    for s in stocks_json["stocks"]:
+        c = np.asarray(s["centroid"], float) @ R.T + t
+        preds.append({**s, "centroid": c.tolist()})
+    score = ev.score_stocks(preds, centroids, [s.id for s in stocks])
+    return {int(preds[i]["id"]): int(t_id) for i, t_id in score.matched.items()}
