@@ -1,0 +1,546 @@
+"""Dense stage: 3D points of the stock pixels, on the CPU (pycolmap's patch-match needs CUDA).
+
+For each pair of neighbouring posed images (driving order) at ``settings.dense_image_size``:
+
+1. a prior depth per stock of the first image (each connected part of its mask takes the median depth of
+   the sparse SfM points inside it; stocks without any take the row's depth) gives, per pixel, where that
+   pixel should fall in the second image; the second image is warped there, so the optical flow left to
+   find is small (a 0.5 m step at 1 m from the row is a 200-px disparity at 640 px);
+2. DIS optical flow both ways (OpenCV), on the whole image, read at the first image's stock pixels;
+3. checks: forward-backward (< ``FB_PX``), same-stock (the flow lands on a stock pixel of the second
+   image's mask), epipolar (< ``EPI_PX`` from the line of the known poses);
+4. midpoint triangulation, kept if in front of both cameras, reprojecting within ``REPROJ_PX`` and with a
+   triangulation angle of at least ``MIN_ANGLE_DEG``;
+5. multi-view consistency: the point's depth must agree (within ``MV_REL`` of the depth) with the depth
+   map that the next pair (or the previous one) gives for a view they share: a third view agrees.
+
+Without masks (``ctx.all_pixels``) every pixel is used (any photo set). Points are in the local frame of
+the georef stage; ``dense/points.ply`` holds them in the geo CRS (double), with the source view per point.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from processing.context import MissingInput, StageContext, StageError
+from processing.geo import LocalFrame
+from processing.georef import _opencv_dist, read_georef
+from processing.plyio import write_ply
+from processing.threads import limit_blas
+
+logger = logging.getLogger(__name__)
+
+FB_PX = 0.75
+EPI_PX = 1.0
+REPROJ_PX = 1.0
+MV_REL = 0.01  # depth agreement with a third view, relative to the depth
+MV_MIN_M = 0.005
+MIN_ANGLE_DEG = 1.5
+MAX_DEPTH_M = 8.0
+
+
+class DenseError(StageError):
+    """Dense points could not be made."""
+
+
+@dataclass
+class View:
+    name: str
+    K: np.ndarray  # 3x3, OpenCV pixel convention, at the dense resolution
+    R: np.ndarray  # cam_from_world rotation (local frame)
+    t: np.ndarray
+    size: tuple[int, int]  # (width, height) at the dense resolution
+    dist: np.ndarray  # OpenCV distortion (native model), zeros if none
+    sparse: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))  # (N, 3) u, v, depth of its SfM points
+
+    @property
+    def centre(self) -> np.ndarray:
+        return -self.R.T @ self.t
+
+    def project(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(pixels (N,2), depth (N,))."""
+        xc = _rows(X, self.R) + self.t
+        z = xc[:, 2]
+        uv = _rows(xc, self.K)
+        return uv[:, :2] / uv[:, 2:3], z
+
+    def backproject(self, xy: np.ndarray, depth: np.ndarray) -> np.ndarray:
+        rays = _rows(np.column_stack([xy, np.ones(len(xy))]), np.linalg.inv(self.K))
+        return _rows(rays * depth[:, None] - self.t, self.R.T)
+
+
+@dataclass
+class Frame:
+    view: View
+    gray: np.ndarray
+    color: np.ndarray
+    mask: np.ndarray  # bool
+    prior: np.ndarray  # (h, w) float32 prior depth
+
+
+@dataclass
+class PairFlow:
+    a: int  # index of the first view
+    b: int
+    warp: np.ndarray  # (h, w, 2) float32: pixel of b where each pixel of a falls at its prior depth
+    fwd: np.ndarray  # (h, w, 2) flow from a to b warped onto a
+    bwd: np.ndarray  # (h, w, 2) flow from warped b back to a
+
+
+@dataclass
+class PairPoints:
+    a: int
+    b: int
+    X: np.ndarray  # (N, 3)
+    xa: np.ndarray  # (N, 2) pixels of a
+    xb: np.ndarray
+    za: np.ndarray  # depth in a
+    zb: np.ndarray
+    depth_a: np.ndarray  # (h, w) depth map of these points on a's grid (nan where none)
+    depth_b: np.ndarray  # on b's grid
+    rgb: np.ndarray  # (N, 3) uint8 colour in a
+
+
+def _rows(X: np.ndarray, M: np.ndarray) -> np.ndarray:
+    """``X @ M.T`` for tall (N, 3) ``X`` without BLAS: OpenBLAS threads oversubscribe the cores under
+    our own thread pool (measured 1.3 s instead of 0.09 s for one 640x480 warp on a loaded machine)."""
+    return sum(X[:, k : k + 1] * M[:, k] for k in range(X.shape[1]))  # type: ignore[return-value]
+
+
+def _sample(field: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """Bilinear samples of a (h, w, 2) field at float pixel positions (clamped at the border)."""
+    import cv2
+
+    n = len(xy)
+    cols = 1024  # remap wants maps under 32767 rows and columns
+    rows = max(1, -(-n // cols))
+    flat = np.zeros((rows * cols, 2), np.float32)
+    flat[:n] = xy
+    m = flat.reshape(rows, cols, 2)
+    out = cv2.remap(field, m[..., 0], m[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    return out.reshape(-1, 2)[:n].astype(np.float64)
+
+
+# -- inputs -----------------------------------------------------------------------------------------------
+def resolve_masks(ctx: StageContext) -> Path | None:
+    if ctx.all_pixels:
+        return None
+    for cand in (ctx.masks_dir, ctx.stage_dir("detect") / "masks"):
+        if cand is not None and Path(cand).is_dir():
+            return Path(cand)
+    raise MissingInput("no stock masks: run the detect stage, pass masks, or reconstruct all pixels")
+
+
+def mask_path(masks: Path, image_name: str) -> Path:
+    """COLMAP's convention (``NAME.JPG.png``), or the image's stem with ``.png``."""
+    p = masks / (image_name + ".png")
+    return p if p.is_file() else masks / (Path(image_name).stem + ".png")
+
+
+def make_views(rec: Any, names: list[str], long_side: int) -> list[View]:
+    """The registered views in ``names`` order, intrinsics scaled to ``long_side``, with their sparse points."""
+    by_name = {rec.image(i).name: rec.image(i) for i in rec.reg_image_ids()}
+    pts = rec.points3D
+    views = []
+    for n in names:
+        im = by_name.get(n)
+        if im is None:
+            continue
+        cam = rec.camera(im.camera_id)
+        s = min(1.0, long_side / max(cam.width, cam.height))
+        K = np.asarray(cam.calibration_matrix(), float).copy()
+        K[:2] *= s
+        K[0, 2] -= 0.5
+        K[1, 2] -= 0.5
+        T = np.asarray(im.cam_from_world().matrix(), float)
+        v = View(n, K, T[:, :3], T[:, 3], (round(cam.width * s), round(cam.height * s)), _opencv_dist(cam))
+        ids = [p.point3D_id for p in im.points2D if p.has_point3D()]
+        if ids:
+            uv, z = v.project(np.array([pts[i].xyz for i in ids]))
+            ok = z > 0
+            v.sparse = np.column_stack([uv[ok], z[ok]])
+        views.append(v)
+    return views
+
+
+def row_plane(views: list[View], masks: Path | None) -> tuple[np.ndarray, float] | None:
+    """The vertical plane of the nearest row of stocks, ``(n, delta)`` with ``n . X = delta`` (local
+    frame, ``n`` horizontal, pointing from the track towards the row); None if no row stands out.
+
+    From the sparse points that fall on stock pixels: their lateral offsets from the camera track form one
+    peak per row in view; the nearest peak is the row being mapped (the one behind it is seen from the
+    next lane, closer)."""
+    import cv2
+
+    if masks is None or len(views) < 3:
+        return None
+    C = np.array([v.centre for v in views])
+    xy = C[:, :2] - C[:, :2].mean(axis=0)
+    u = np.linalg.svd(xy, full_matrices=False)[2][0]
+    n = np.array([-u[1], u[0], 0.0])
+    look = np.mean([v.R[2] for v in views], axis=0)
+    if n @ look < 0:
+        n = -n
+    offsets = []
+    for v in views:
+        if not len(v.sparse):
+            continue
+        m = cv2.imread(str(mask_path(masks, v.name)), cv2.IMREAD_GRAYSCALE)
+        if m is None:
+            continue
+        m = cv2.resize(m, v.size, interpolation=cv2.INTER_NEAREST)
+        ui = np.clip(np.round(v.sparse[:, :2]).astype(int), 0, [v.size[0] - 1, v.size[1] - 1])
+        on = m[ui[:, 1], ui[:, 0]] > 127
+        if on.any():
+            X = v.backproject(v.sparse[on, :2], v.sparse[on, 2])
+            offsets.append(_rows(X - C.mean(axis=0), n[None, :])[:, 0])
+    if not offsets:
+        return None
+    lat = np.concatenate(offsets)
+    lat = lat[(lat > 0.2) & (lat < MAX_DEPTH_M)]
+    if len(lat) < 20:
+        return None
+    hist, edges = np.histogram(lat, bins=np.arange(0.2, MAX_DEPTH_M + 0.05, 0.05))
+    hist = np.convolve(hist, np.ones(5) / 5, mode="same")
+    strong = np.nonzero(hist >= 0.3 * hist.max())[0]
+    k = strong[0]
+    while k + 1 < len(hist) and hist[k + 1] >= hist[k]:
+        k += 1
+    peak = 0.5 * (edges[k] + edges[k + 1])
+    near = lat[np.abs(lat - peak) < 0.3]
+    d = float(np.median(near))
+    logger.info("dense: nearest row %.2f m from the track (%d sparse stock points)", d, len(near))
+    return n, float(n @ C.mean(axis=0) + d)
+
+
+def prior_depth(view: View, mask: np.ndarray, plane: tuple[np.ndarray, float] | None) -> np.ndarray:
+    """Per-pixel prior depth: on the row's plane where there is one, else the median depth of the view's
+    sparse points inside its mask (a fronto-parallel plane)."""
+    h, w = mask.shape
+    sp = view.sparse
+    if len(sp):
+        ui = np.clip(np.round(sp[:, :2]).astype(int), 0, [w - 1, h - 1])
+        z_in = sp[mask[ui[:, 1], ui[:, 0]], 2]
+        default = float(np.median(z_in)) if len(z_in) >= 5 else float(np.median(sp[:, 2]))
+    else:
+        default = 2.0
+    if plane is None:
+        return np.full((h, w), default, np.float32)
+    n, delta = plane
+    n_cam = view.R @ n
+    d_cam = delta + n_cam @ view.t
+    ys, xs = np.mgrid[0:h, 0:w]
+    rays = _rows(np.stack([xs, ys, np.ones_like(xs)], -1).reshape(-1, 3).astype(np.float64), np.linalg.inv(view.K))
+    den = _rows(rays, n_cam[None, :])[:, 0]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        z = d_cam / den
+    z[~np.isfinite(z) | (z <= 0.05) | (z > MAX_DEPTH_M)] = default
+    return z.reshape(h, w).astype(np.float32)
+
+
+def load_frame(view: View, images: Path, masks: Path | None, plane: tuple[np.ndarray, float] | None = None) -> Frame:
+    import cv2
+
+    path = images / view.name
+    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if img is None:
+        raise DenseError(f"cannot read image {path}")
+    if (img.shape[1], img.shape[0]) != view.size:
+        img = cv2.resize(img, view.size, interpolation=cv2.INTER_AREA)
+    if np.any(view.dist):
+        img = cv2.undistort(img, view.K, view.dist)
+    gray = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+    if masks is None:
+        mask = np.ones(gray.shape, bool)
+    else:
+        m = cv2.imread(str(mask_path(masks, view.name)), cv2.IMREAD_GRAYSCALE)
+        if m is None:
+            logger.warning("dense: no mask for %s; the image gives no points", view.name)
+            mask = np.zeros(gray.shape, bool)
+        else:
+            if (m.shape[1], m.shape[0]) != view.size:
+                m = cv2.resize(m, view.size, interpolation=cv2.INTER_NEAREST)
+            if np.any(view.dist):
+                m = cv2.undistort(m, view.K, view.dist)
+            mask = m > 127
+    return Frame(view, gray, img, mask, prior_depth(view, mask, plane))
+
+
+# -- geometry ---------------------------------------------------------------------------------------------
+def fundamental(a: View, b: View) -> np.ndarray:
+    R = b.R @ a.R.T
+    t = b.t - R @ a.t
+    tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
+    return np.linalg.inv(b.K).T @ tx @ R @ np.linalg.inv(a.K)
+
+
+def epipolar_distance(F: np.ndarray, xa: np.ndarray, xb: np.ndarray) -> np.ndarray:
+    ha = np.column_stack([xa, np.ones(len(xa))])
+    hb = np.column_stack([xb, np.ones(len(xb))])
+    lines = _rows(ha, F)  # lines in b
+    return np.abs((lines * hb).sum(1)) / np.maximum(np.hypot(lines[:, 0], lines[:, 1]), 1e-12)
+
+
+def triangulate_midpoint(a: View, b: View, xa: np.ndarray, xb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(points (N,3), triangulation angle in degrees (N,)) from two views' pixels."""
+    da = _rows(np.column_stack([xa, np.ones(len(xa))]), a.R.T @ np.linalg.inv(a.K))
+    db = _rows(np.column_stack([xb, np.ones(len(xb))]), b.R.T @ np.linalg.inv(b.K))
+    da /= np.linalg.norm(da, axis=1, keepdims=True)
+    db /= np.linalg.norm(db, axis=1, keepdims=True)
+    ca, cb = a.centre, b.centre
+    w0 = ca - cb
+    bb = (da * db).sum(1)
+    d = _rows(da, w0[None, :])[:, 0]
+    e = _rows(db, w0[None, :])[:, 0]
+    den = np.maximum(1.0 - bb**2, 1e-12)
+    lam = (bb * e - d) / den
+    mu = (e - bb * d) / den
+    X = 0.5 * ((ca + lam[:, None] * da) + (cb + mu[:, None] * db))
+    ang = np.degrees(np.arccos(np.clip(bb, -1.0, 1.0)))
+    return X, ang
+
+
+def prior_warp(fa: Frame, b: View) -> np.ndarray:
+    """(h, w, 2) float32: where each pixel of a lands in b at its prior depth."""
+    h, w = fa.mask.shape
+    ys, xs = np.mgrid[0:h, 0:w]
+    xy = np.column_stack([xs.ravel(), ys.ravel()]).astype(np.float64)
+    X = fa.view.backproject(xy, fa.prior.ravel().astype(np.float64))
+    uv, _ = b.project(X)
+    return uv.reshape(h, w, 2).astype(np.float32)
+
+
+# -- flow -------------------------------------------------------------------------------------------------
+def pair_flow(fa: Frame, fb: Frame, ia: int, ib: int, preset: int | None = None) -> PairFlow:
+    import cv2
+
+    warp = prior_warp(fa, fb.view)
+    warped = cv2.remap(fb.gray, warp[..., 0], warp[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    # background (ground, leaves) at another depth would drag the flow of thin trunks with it: grey it out
+    mb = cv2.remap(fb.mask.astype(np.uint8), warp[..., 0], warp[..., 1], cv2.INTER_NEAREST) > 0
+    a = np.where(fa.mask, fa.gray, 128).astype(np.uint8)
+    b = np.where(mb, warped, 128).astype(np.uint8)
+    dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM if preset is None else preset)  # type: ignore[attr-defined]
+    dis.setFinestScale(0)  # the preset stops at half resolution: measured 10 -> 7 mm median error
+    fwd = dis.calc(a, b, None)
+    bwd = dis.calc(b, a, None)
+    return PairFlow(ia, ib, warp, fwd, bwd)
+
+
+def _raster(xy: np.ndarray, z: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    w, h = size
+    out = np.full((h, w), np.nan, np.float32)
+    xi = np.round(xy).astype(int)
+    ok = (xi[:, 0] >= 0) & (xi[:, 0] < w) & (xi[:, 1] >= 0) & (xi[:, 1] < h)
+    order = np.argsort(-z[ok])  # nearest written last: a z-buffer
+    out[xi[ok][order, 1], xi[ok][order, 0]] = z[ok][order]
+    return out
+
+
+def pair_points(fa: Frame, fb: Frame, flow: PairFlow, stride: int = 1) -> PairPoints:
+    """The points of one pair that pass the two-view checks."""
+    ys, xs = np.nonzero(fa.mask[::stride, ::stride])
+    xa = np.column_stack([xs * stride, ys * stride]).astype(np.float64)
+    f = _sample(flow.fwd, xa)
+    y = xa + f
+    g = _sample(flow.bwd, y)
+    ok = np.hypot(*(f + g).T) < FB_PX if len(xa) else np.zeros(0, bool)
+    xb = _sample(flow.warp, y)
+    w, h = fb.view.size
+    ok &= (xb[:, 0] >= 0) & (xb[:, 0] <= w - 1) & (xb[:, 1] >= 0) & (xb[:, 1] <= h - 1)
+    xi = np.clip(np.round(xb).astype(int), 0, [w - 1, h - 1])
+    ok &= fb.mask[xi[:, 1], xi[:, 0]]  # same stock: lands on a stock pixel of b
+    ok &= epipolar_distance(fundamental(fa.view, fb.view), xa, xb) < EPI_PX
+    xa, xb = xa[ok], xb[ok]
+    X, ang = triangulate_midpoint(fa.view, fb.view, xa, xb)
+    ua, za = fa.view.project(X)
+    ub, zb = fb.view.project(X)
+    good = (za > 0.05) & (zb > 0.05) & (za < MAX_DEPTH_M) & (ang >= MIN_ANGLE_DEG)
+    good &= (np.hypot(*(ua - xa).T) < REPROJ_PX) & (np.hypot(*(ub - xb).T) < REPROJ_PX)
+    X, xa, xb, za, zb = X[good], xa[good], xb[good], za[good], zb[good]
+    xi = np.round(xa).astype(int)
+    rgb = fa.color[xi[:, 1], xi[:, 0], ::-1].copy()
+    return PairPoints(flow.a, flow.b, X, xa, xb, za, zb, _raster(xa, za, fa.view.size), _raster(xb, zb, fb.view.size), rgb)
+
+
+def _agrees(depth_map: np.ndarray, xy: np.ndarray, z: np.ndarray) -> np.ndarray:
+    h, w = depth_map.shape
+    xi = np.round(xy).astype(int)
+    ok = (xi[:, 0] >= 0) & (xi[:, 0] < w) & (xi[:, 1] >= 0) & (xi[:, 1] < h)
+    d = np.full(len(z), np.nan)
+    d[ok] = depth_map[xi[ok, 1], xi[ok, 0]]
+    with np.errstate(invalid="ignore"):
+        return np.abs(d - z) < np.maximum(MV_REL * z, MV_MIN_M)
+
+
+def consistent(pp: PairPoints, before: PairPoints | None, after: PairPoints | None) -> np.ndarray:
+    """Points of ``pp`` whose depth a third view confirms: the next pair's depth map of b (its first
+    view), or the previous pair's depth map of a (its second view)."""
+    ok = np.zeros(len(pp.X), bool)
+    if after is not None:
+        ok |= _agrees(after.depth_a, pp.xb, pp.zb)
+    if before is not None:
+        ok |= _agrees(before.depth_b, pp.xa, pp.za)
+    return ok
+
+
+# -- the stage --------------------------------------------------------------------------------------------
+@dataclass
+class DenseResult:
+    points: np.ndarray  # (N, 3) local frame
+    view: np.ndarray  # (N,) index of the source view
+    color: np.ndarray  # (N, 3) uint8 RGB
+    pairs: int
+    seconds: dict[str, float]
+
+
+def densify(views: list[View], images: Path, masks: Path | None, *, threads: int = 2, stride: int = 1, progress: Any = None) -> DenseResult:
+    """Points of every neighbouring pair of ``views`` (in driving order) passing all checks."""
+    with limit_blas(1):
+        return _densify(views, images, masks, threads=threads, stride=stride, progress=progress)
+
+
+def _densify(views: list[View], images: Path, masks: Path | None, *, threads: int, stride: int, progress: Any) -> DenseResult:
+    import cv2
+
+    cv2.setNumThreads(max(1, threads))
+    n = len(views)
+    if n < 2:
+        raise DenseError(f"dense needs at least 2 posed images, got {n}")
+    t0 = time.perf_counter()
+    seconds = {"load": 0.0, "flow": 0.0, "points": 0.0}
+    frames: dict[int, Frame] = {}
+    plane = row_plane(views, masks)
+
+    def frame(i: int) -> Frame:
+        if i not in frames:
+            ta = time.perf_counter()
+            frames[i] = load_frame(views[i], images, masks, plane)
+            seconds["load"] += time.perf_counter() - ta
+        return frames[i]
+
+    def work(k: int) -> PairPoints:
+        tf = time.perf_counter()
+        fl = pair_flow(frames[k], frames[k + 1], k, k + 1)
+        t1 = time.perf_counter()
+        pp = pair_points(frames[k], frames[k + 1], fl, stride)
+        seconds["flow"] += t1 - tf
+        seconds["points"] += time.perf_counter() - t1
+        return pp
+
+    def pairs() -> Iterator[PairPoints]:
+        # `threads` pairs at a time (OpenCV and numpy release the GIL)
+        with ThreadPoolExecutor(max_workers=max(1, threads)) as pool:
+            futures = []
+            for k in range(n - 1):
+                frame(k)
+                frame(k + 1)
+                futures.append(pool.submit(work, k))
+                while len(futures) > threads:
+                    yield futures.pop(0).result()
+                    for old in [i for i in frames if i < k - threads - 1]:
+                        del frames[old]
+            for fut in futures:
+                yield fut.result()
+
+    pts, vidx, cols = [], [], []
+
+    def emit(pp: PairPoints, before: PairPoints | None, after: PairPoints | None) -> None:
+        ok = consistent(pp, before, after) if (before or after) else np.ones(len(pp.X), bool)
+        pts.append(pp.X[ok])
+        vidx.append(np.full(int(ok.sum()), pp.a, np.int32))
+        cols.append(pp.rgb[ok])
+        if progress:
+            progress(len(pts) / (n - 1), f"pair {len(pts)}/{n - 1}: {int(ok.sum())} points")
+
+    prev: PairPoints | None = None
+    cur: PairPoints | None = None
+    for nxt in pairs():  # each pair is kept once its successor is known (a third view to agree)
+        if cur is not None:
+            emit(cur, prev, nxt)
+        prev, cur = cur, nxt
+    if cur is not None:
+        emit(cur, prev, None)
+    seconds["total"] = time.perf_counter() - t0
+    P = np.concatenate(pts) if pts else np.zeros((0, 3))
+    V = np.concatenate(vidx) if vidx else np.zeros(0, np.int32)
+    C = np.concatenate(cols).astype(np.uint8) if cols else np.zeros((0, 3), np.uint8)
+    return DenseResult(P, V, C, n - 1, seconds)
+
+
+def run(ctx: StageContext) -> Path:
+    """Dense stock points; returns ``work_dir/dense`` (skipped when points.ply and summary.json exist)."""
+    out = ctx.stage_dir("dense")
+    if (out / "summary.json").is_file() and (out / "points.ply").is_file():
+        logger.info("dense: already done in %s", out)
+        return out
+    out.mkdir(parents=True, exist_ok=True)
+    rec, cams = read_georef(ctx)
+    names = [c["name"] for c in cams["cameras"] if c["registered"]]
+    names = _driving_order(names, cams)
+    masks = resolve_masks(ctx)
+    long_side = int(getattr(ctx.settings, "dense_image_size", 640))
+    views = make_views(rec, names, long_side)
+    res = densify(views, ctx.images(), masks, threads=int(getattr(ctx.settings, "threads", 2)), progress=ctx.report)
+    frame = LocalFrame.from_json(cams) if cams.get("georeferenced") else None
+    world = frame.to_world(res.points) if frame else res.points
+    write_ply(out / "points.ply", world, None, properties={
+        "view": res.view.astype(np.int32),
+        "red": res.color[:, 0], "green": res.color[:, 1], "blue": res.color[:, 2],
+    })
+    summary = {
+        "points": int(len(res.points)),
+        "pairs": res.pairs,
+        "views": [v.name for v in views],
+        "image_size": list(views[0].size) if views else None,
+        "masks": str(masks) if masks else None,
+        "crs": cams.get("crs"),
+        "origin": cams.get("origin"),
+        "seconds": res.seconds,
+    }
+    (out / "summary.json.part").write_text(json.dumps(summary, indent=1) + "\n")
+    (out / "summary.json.part").replace(out / "summary.json")
+    logger.info("dense: %d points from %d pairs in %.1f s", len(res.points), res.pairs, res.seconds["total"])
+    return out
+
+
+def _driving_order(names: list[str], cams: dict[str, Any]) -> list[str]:
+    """Registered names sorted along the track (the order they were given, when it is monotonic)."""
+    c = {e["name"]: np.array(e["center_local"]) for e in cams["cameras"] if e.get("registered")}
+    if len(names) < 3:
+        return names
+    P = np.array([c[n] for n in names])
+    Q = P - P.mean(axis=0)
+    sv = np.linalg.svd(Q, compute_uv=False)
+    if sv[0] ** 2 < 0.95 * (sv**2).sum():  # not a row (any photo set): keep the given order
+        return names
+    d = np.linalg.svd(Q, full_matrices=False)[2][0]
+    s = _rows(P, d[None, :])[:, 0]
+    if np.all(np.diff(s) > 0) or np.all(np.diff(s) < 0):
+        return names
+    order = np.argsort(s, kind="stable")
+    return [names[i] for i in order]
+
+
+def read_dense(ctx: StageContext) -> tuple[np.ndarray, dict[str, Any]]:
+    """(points in the local frame, dense summary) of a finished dense stage."""
+    from processing.plyio import read_ply
+
+    d = ctx.stage_dir("dense")
+    if not (d / "summary.json").is_file():
+        raise MissingInput(f"dense stage not done: no {d / 'summary.json'}")
+    summary = json.loads((d / "summary.json").read_text())
+    pc = read_ply(d / "points.ply")
+    pts = pc.points
+    if summary.get("origin") is not None:
+        pts = pts - np.asarray(summary["origin"], float)
+    return pts, summary

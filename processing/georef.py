@@ -1,0 +1,427 @@
+"""Georef stage: the SfM model moved into the row's local metric frame, levelled first.
+
+A tractor row's GNSS positions are nearly collinear, so a free similarity fit to them leaves the roll about
+the row axis undetermined (tilt errors up to 175 degrees measured). So:
+
+1. *Level*: the model's up direction, by the first of these that the input allows (``settings.level``
+   picks one): the camera's own angle values (``Camera:Pitch``/``Camera:Roll`` XMP tags, the Sequoia's
+   IMU) averaged over the images; the ground plane of the sparse points (RANSAC, normal within 30 degrees
+   of the cameras' mean up); the camera mount alone (a sideways camera on a tractor has y ~ down). The
+   ground plane tilts with the terrain across the row (measured 0.6 degrees here, 1.5 cm at the stocks);
+   the IMU does not.
+2. *Fit*: scale, yaw and translation (4 DoF) to the GNSS positions, robust (soft-L1 on residuals in units
+   of each fix's sigma). Two small tilts about the horizontal axes are fitted too, held to the levelled
+   attitude by a prior of ``level_sigma_deg``: the along-row tilt is then set by the GNSS heights where
+   they are good (RTK), and the roll about the row, which no collinear track can see, stays levelled.
+3. *Ground control points* (ODM gcp_list.txt), where given, are triangulated in the model from their
+   image observations and enter the same fit with their own sigma; three or more that span an area fix
+   the full attitude on their own.
+
+Output ``work_dir/georef/``: ``model/`` (the COLMAP model in the local frame), ``cameras.json`` (per image:
+name, registered, centre in the geo CRS and local frame, prior and residual; the transform; the frame).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import re
+import shutil
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from processing.context import MissingInput, StageContext, StageError
+from processing.geo import GcpFile, LocalFrame, read_gcp, read_geo, transform
+from processing.sfm import Prior, priors_from_geo, read_frame, read_model, resolve_geo
+
+logger = logging.getLogger(__name__)
+
+
+class GeorefError(StageError):
+    """The model cannot be put in the world frame."""
+
+
+@dataclass
+class Similarity:
+    """``local = scale * R @ model + t``."""
+
+    scale: float
+    R: np.ndarray
+    t: np.ndarray
+
+    def apply(self, x: np.ndarray) -> np.ndarray:
+        return self.scale * np.asarray(x, float).reshape(-1, 3) @ self.R.T + self.t
+
+    def to_json(self) -> dict[str, Any]:
+        return {"scale": self.scale, "rotation": self.R.tolist(), "translation": self.t.tolist()}
+
+    @classmethod
+    def from_json(cls, d: dict[str, Any]) -> Similarity:
+        return cls(float(d["scale"]), np.array(d["rotation"], float), np.array(d["translation"], float))
+
+    @classmethod
+    def identity(cls) -> Similarity:
+        return cls(1.0, np.eye(3), np.zeros(3))
+
+
+# -- levelling --------------------------------------------------------------------------------------------
+def camera_centres(rec: Any) -> dict[str, np.ndarray]:
+    return {rec.image(i).name: np.asarray(rec.image(i).projection_center(), float) for i in rec.reg_image_ids()}
+
+
+def mount_up(rec: Any) -> np.ndarray:
+    """Mean of the cameras' -y axes in the model frame (OpenCV camera: y points down in the image)."""
+    ys = [np.asarray(rec.image(i).cam_from_world().rotation.matrix(), float)[1] for i in rec.reg_image_ids()]
+    u = -np.mean(ys, axis=0)
+    return u / np.linalg.norm(u)
+
+
+_XMP_ANGLE = {k: (re.compile(rf'Camera:{k}="([-+0-9.eE]+)"'.encode()), re.compile(rf"<Camera:{k}>([-+0-9.eE]+)</Camera:{k}>".encode())) for k in ("Pitch", "Roll")}
+
+
+def camera_angles(path: Path) -> tuple[float, float] | None:
+    """(pitch, roll) degrees from an image's XMP ``Camera:`` tags, or None: pitch of the optical axis above
+    the horizon, roll about it (0 when the image x axis is level)."""
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(256 * 1024)
+    except OSError:
+        return None
+    out = []
+    for key in ("Pitch", "Roll"):
+        m = _XMP_ANGLE[key][0].search(head) or _XMP_ANGLE[key][1].search(head)
+        if m is None:
+            return None
+        out.append(float(m.group(1)))
+    return out[0], out[1]
+
+
+def imu_up(rec: Any, images_dir: Path) -> tuple[np.ndarray, int] | None:
+    """Up of the model from the cameras' angle values: per image, the up vector in the camera frame
+    (``(-sin roll, -cos, sin pitch)``), taken to the model frame by its pose, averaged."""
+    ups = []
+    for i in rec.reg_image_ids():
+        im = rec.image(i)
+        ang = camera_angles(Path(images_dir) / im.name)
+        if ang is None:
+            continue
+        sp, sr = math.sin(math.radians(ang[0])), math.sin(math.radians(ang[1]))
+        u_cam = np.array([-sr, -math.sqrt(max(0.0, 1.0 - sp * sp - sr * sr)), sp])
+        R = np.asarray(im.cam_from_world().rotation.matrix(), float)
+        ups.append(R.T @ u_cam)
+    if len(ups) < 3:
+        return None
+    u = np.mean(ups, axis=0)
+    return u / np.linalg.norm(u), len(ups)
+
+
+def level(rec: Any, images_dir: Path, method: str = "auto") -> tuple[np.ndarray, dict[str, Any]]:
+    """The model's up and how it was found (``method``: auto | imu | ground | mount)."""
+    if method not in ("auto", "imu", "ground", "mount"):
+        raise GeorefError(f"unknown levelling method {method!r}")
+    g_up, info = ground_up(rec) if method in ("auto", "ground", "imu") else (mount_up(rec), {"method": "mount"})
+    if method in ("auto", "imu"):
+        found = imu_up(rec, images_dir)
+        if found is not None:
+            up, n = found
+            apart = math.degrees(math.acos(min(1.0, float(up @ g_up))))
+            info = {**info, "ground_method": info["method"], "method": "imu", "imu_images": n, "imu_vs_ground_deg": apart}
+            if apart > 8.0:
+                logger.warning("georef: camera angles and ground plane disagree by %.1f deg", apart)
+            return up, info
+        if method == "imu":
+            raise GeorefError("no camera angle values (XMP Camera:Pitch/Roll) in the images")
+    return g_up, info
+
+
+def ground_up(rec: Any, *, max_angle_deg: float = 30.0, seed: int = 0) -> tuple[np.ndarray, dict[str, Any]]:
+    """Up of the model from the ground plane of its sparse points; falls back to :func:`mount_up`.
+
+    The ground is searched among points below the cameras (along the mount's up), as the plane with most
+    inliers whose normal is within ``max_angle_deg`` of that up."""
+    u0 = mount_up(rec)
+    pts = np.array([p.xyz for p in rec.points3D.values()], float).reshape(-1, 3)
+    centres = np.array(list(camera_centres(rec).values()))
+    info: dict[str, Any] = {"method": "mount", "mount_up": u0.tolist()}
+    if len(pts) < 50 or len(centres) < 2:
+        return u0, info
+    scale = _model_scale(centres)
+    h = (pts - centres.mean(axis=0)) @ u0
+    below = pts[h < np.percentile(h, 50)]
+    if len(below) < 30:
+        return u0, info
+    rng = np.random.default_rng(seed)
+    thr = 0.03 * scale  # about 3 cm for a metric model of 0.5 m camera spacing
+    cos_max = math.cos(math.radians(max_angle_deg))
+    best_n, best_inl = None, np.zeros(len(below), bool)
+    for _ in range(300):
+        a, b, c = below[rng.choice(len(below), 3, replace=False)]
+        n = np.cross(b - a, c - a)
+        nn = np.linalg.norm(n)
+        if nn < 1e-12:
+            continue
+        n /= nn
+        if abs(n @ u0) < cos_max:
+            continue
+        inl = np.abs((below - a) @ n) < thr
+        if inl.sum() > best_inl.sum():
+            best_n, best_inl = n, inl
+    if best_n is None or best_inl.sum() < max(30, 0.2 * len(below)):
+        return u0, info
+    q = below[best_inl]
+    for _ in range(3):  # refit on inliers (least squares), then re-select
+        c = q.mean(axis=0)
+        _, _, vt = np.linalg.svd(q - c, full_matrices=False)
+        n = vt[2]
+        inl = np.abs((below - c) @ n) < thr
+        q = below[inl]
+    n = n if n @ u0 > 0 else -n
+    info.update({"method": "ground", "ground_points": int(len(q)), "ground_tilt_from_mount_deg": math.degrees(math.acos(min(1.0, float(n @ u0))))})
+    return n, info
+
+
+def _model_scale(centres: np.ndarray) -> float:
+    """Metres per model unit, roughly: models in the prior frame are metric; else assume 0.5 m spacing."""
+    if len(centres) < 2:
+        return 1.0
+    steps = np.linalg.norm(np.diff(centres, axis=0), axis=1)
+    return float(np.median(steps) / 0.5) if np.median(steps) > 0 else 1.0
+
+
+def rotation_to_z(up: np.ndarray) -> np.ndarray:
+    """The smallest rotation taking ``up`` to +z."""
+    u = up / np.linalg.norm(up)
+    z = np.array([0.0, 0.0, 1.0])
+    v = np.cross(u, z)
+    s, c = np.linalg.norm(v), float(u @ z)
+    if s < 1e-12:
+        return np.eye(3) if c > 0 else np.diag([1.0, -1.0, -1.0])
+    k = v / s
+    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    ang = math.atan2(s, c)
+    return np.eye(3) + math.sin(ang) * K + (1 - math.cos(ang)) * K @ K
+
+
+def _rotvec(w: np.ndarray) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_rotvec(w).as_matrix()
+
+
+# -- fitting ----------------------------------------------------------------------------------------------
+@dataclass
+class Observation:
+    model: np.ndarray  # (3,)
+    world: np.ndarray  # (3,) local frame
+    sigma_h: float
+    sigma_v: float
+    kind: str  # camera | gcp
+    name: str
+
+
+def fit_levelled(obs: list[Observation], up_model: np.ndarray, *, level_sigma_deg: float = 2.0) -> tuple[Similarity, dict[str, Any]]:
+    """Robust similarity with a levelled attitude: see the module doc."""
+    from scipy.optimize import least_squares
+
+    if len(obs) < 2:
+        raise GeorefError(f"a fit needs at least 2 positioned points, got {len(obs)}")
+    Rl = rotation_to_z(up_model)
+    M = np.array([o.model for o in obs]) @ Rl.T  # levelled model coordinates
+    W = np.array([o.world for o in obs])
+    sig = np.array([[o.sigma_h, o.sigma_h, o.sigma_v] for o in obs])
+    # initial 4-DoF by weighted 2D Procrustes with scale
+    w = 1.0 / sig[:, 0] ** 2
+    mc = (w[:, None] * M[:, :2]).sum(0) / w.sum()
+    wc = (w[:, None] * W[:, :2]).sum(0) / w.sum()
+    a, b = M[:, :2] - mc, W[:, :2] - wc
+    cross = (w * (a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0])).sum()
+    dot = (w * (a * b).sum(1)).sum()
+    theta0 = math.atan2(cross, dot)
+    spread = (w * (a**2).sum(1)).sum()
+    s0 = math.hypot(cross, dot) / spread if spread > 0 else 1.0
+    if not math.isfinite(s0) or s0 <= 0:
+        s0 = 1.0
+    Rz0 = _rz(theta0)
+    t0 = (W - s0 * M @ Rz0.T).mean(axis=0)
+    lvl = math.radians(level_sigma_deg)
+
+    def unpack(p: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+        return math.exp(p[0]), _rotvec(np.array([p[2], p[3], 0.0])) @ _rz(p[1]), p[4:7]
+
+    def residuals(p: np.ndarray) -> np.ndarray:
+        s, R, t = unpack(p)
+        r = ((s * M @ R.T + t) - W) / sig
+        return np.concatenate([r.ravel(), [p[2] / lvl, p[3] / lvl]])
+
+    p0 = np.array([math.log(s0), theta0, 0.0, 0.0, *t0])
+    sol = least_squares(residuals, p0, loss="soft_l1", f_scale=3.0, method="trf", x_scale="jac", max_nfev=200)
+    s, R, t = unpack(sol.x)
+    sim = Similarity(s, R @ Rl, t)
+    res = sim.apply(np.array([o.model for o in obs])) - W
+    info = {
+        "scale": s,
+        "yaw_deg": math.degrees(sol.x[1]),
+        "tilt_from_level_deg": math.degrees(math.hypot(sol.x[2], sol.x[3])),
+        "residual_h_median_m": float(np.median(np.linalg.norm(res[:, :2], axis=1))),
+        "residual_v_median_m": float(np.median(np.abs(res[:, 2]))),
+        "observations": {k: sum(1 for o in obs if o.kind == k) for k in ("camera", "gcp")},
+    }
+    return sim, info
+
+
+def _rz(theta: float) -> np.ndarray:
+    c, s = math.cos(theta), math.sin(theta)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+# -- ground control points --------------------------------------------------------------------------------
+def triangulate_gcps(rec: Any, gcp: GcpFile, frame: LocalFrame, sigma_m: float = 0.02) -> list[Observation]:
+    """Each ground point seen in >= 2 registered images, triangulated in the model (DLT, undistorted)."""
+    import cv2
+
+    by_name = {rec.image(i).name: rec.image(i) for i in rec.reg_image_ids()}
+    out = []
+    for key, observations in gcp.points().items():
+        rows = []
+        for o in observations:
+            im = by_name.get(o.image)
+            if im is None:
+                continue
+            cam = rec.camera(im.camera_id)
+            K = np.asarray(cam.calibration_matrix(), float)
+            dist = _opencv_dist(cam)
+            uv = np.array([[[o.px - 0.5, o.py - 0.5]]], float)  # to OpenCV's pixel centres
+            xn = cv2.undistortPoints(uv, _opencv_K(K), dist).reshape(2)
+            P = np.asarray(im.cam_from_world().matrix(), float)
+            rows.append(xn[0] * P[2] - P[0])
+            rows.append(xn[1] * P[2] - P[1])
+        if len(rows) < 4:
+            logger.info("GCP %s: seen in fewer than 2 registered images", key)
+            continue
+        _, _, vt = np.linalg.svd(np.array(rows))
+        X = vt[-1][:3] / vt[-1][3]
+        o0 = observations[0]
+        world = transform(np.array([[o0.x, o0.y, o0.z]]), gcp.crs, frame.crs)
+        out.append(Observation(X, frame.to_local(world)[0], sigma_m, sigma_m, "gcp", key))
+    return out
+
+
+def _opencv_K(K: np.ndarray) -> np.ndarray:
+    K = K.copy()
+    K[0, 2] -= 0.5
+    K[1, 2] -= 0.5
+    return K
+
+
+def _opencv_dist(cam: Any) -> np.ndarray:
+    name = cam.model.name
+    p = list(cam.params)
+    if name in ("OPENCV", "FULL_OPENCV"):
+        return np.array(p[4:], float)
+    if name == "SIMPLE_RADIAL":
+        return np.array([p[3], 0, 0, 0], float)
+    if name == "RADIAL":
+        return np.array([p[3], p[4], 0, 0], float)
+    return np.zeros(4)
+
+
+# -- the stage --------------------------------------------------------------------------------------------
+def run(ctx: StageContext) -> Path:
+    """Level and georeference the SfM model; returns ``work_dir/georef``."""
+    import pycolmap
+
+    out = ctx.stage_dir("georef")
+    if (out / "cameras.json").is_file() and (out / "model").is_dir():
+        logger.info("georef: already done in %s", out)
+        return out
+    t0 = time.perf_counter()
+    sfm_dir = ctx.stage_dir("sfm")
+    rec = read_model(sfm_dir)
+    summary = json.loads((sfm_dir / "summary.json").read_text()) if (sfm_dir / "summary.json").is_file() else {}
+    frame = read_frame(sfm_dir)
+    geo_path = resolve_geo(ctx)
+    priors: dict[str, Prior] = {}
+    if geo_path is not None:
+        frame_geo, priors = priors_from_geo(read_geo(geo_path))
+        if frame is None:
+            frame = frame_geo
+        elif frame.to_json() != frame_geo.to_json():
+            raise GeorefError(f"{geo_path} changed since the sfm stage ran (local frame differs)")
+    centres = camera_centres(rec)
+    up, level_info = level(rec, ctx.images(), getattr(ctx.settings, "level", "auto"))
+    ctx.report(0.3, "levelled")
+    obs = [Observation(c, np.array(priors[n].position), priors[n].sigma_h, priors[n].sigma_v, "camera", n) for n, c in centres.items() if n in priors]
+    gcp_path = ctx.gcp_path or (ctx.acq_dir / "gcp_list.txt" if (ctx.acq_dir / "gcp_list.txt").is_file() else None)
+    if gcp_path is not None:
+        gcp = read_gcp(gcp_path)
+        if frame is None:
+            pts = transform(np.array([[o.x, o.y, o.z] for o in gcp.observations]), gcp.crs, gcp.crs)
+            from processing.geo import working_crs
+
+            frame = LocalFrame.around(working_crs(gcp.crs, pts), transform(pts, gcp.crs, working_crs(gcp.crs, pts)))
+        obs += triangulate_gcps(rec, gcp, frame)
+    fit_info: dict[str, Any]
+    if frame is not None and len(obs) >= 2:
+        sigma = 0.5 if level_info["method"] == "imu" else 2.0  # degrees: how far the fit may tilt the levelling
+        sim, fit_info = fit_levelled(obs, up, level_sigma_deg=sigma)
+        georeferenced = True
+    else:  # no positions: levelled only, model units
+        logger.warning("georef: fewer than 2 positioned images; the model is levelled but not georeferenced")
+        sim = Similarity(1.0, rotation_to_z(up), np.zeros(3))
+        fit_info = {"observations": {"camera": len(obs)}}
+        georeferenced = False
+    rec.transform(pycolmap.Sim3d(sim.scale, pycolmap.Rotation3d(sim.R), sim.t))
+    tmp = out / "model.part"
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    rec.write_binary(str(tmp))
+    shutil.rmtree(out / "model", ignore_errors=True)
+    tmp.rename(out / "model")
+    names = summary.get("registered_names", []) + summary.get("unregistered_names", [])
+    for n in centres:
+        if n not in names:
+            names.append(n)
+    cams = []
+    for n in names:
+        entry: dict[str, Any] = {"name": n, "registered": n in centres}
+        if n in centres:
+            local = sim.apply(centres[n])[0]
+            entry["center_local"] = local.tolist()
+            if frame is not None and georeferenced:
+                entry["center"] = frame.to_world(local)[0].tolist()
+            if n in priors:
+                entry["prior_local"] = list(priors[n].position)
+                entry["residual_m"] = float(np.linalg.norm(local - np.array(priors[n].position)))
+        cams.append(entry)
+    doc = {
+        "georeferenced": georeferenced,
+        "crs": frame.to_json()["crs"] if frame else None,
+        "origin": list(frame.origin) if frame else None,
+        "transform_model_to_local": sim.to_json(),
+        "levelling": level_info,
+        "fit": fit_info,
+        "registered": len(centres),
+        "images": len(names),
+        "seconds": time.perf_counter() - t0,
+        "cameras": cams,
+    }
+    (out / "cameras.json.part").write_text(json.dumps(doc, indent=1) + "\n")
+    (out / "cameras.json.part").replace(out / "cameras.json")
+    logger.info("georef: %s, fit %s", level_info.get("method"), {k: v for k, v in fit_info.items() if k != "observations"})
+    ctx.report(1.0, "georeferenced" if georeferenced else "levelled (no positions)")
+    return out
+
+
+def read_georef(ctx_or_dir: StageContext | Path) -> tuple[Any, dict[str, Any]]:
+    """(the levelled local-frame model, cameras.json) of a finished georef stage."""
+    import pycolmap
+
+    d = ctx_or_dir.stage_dir("georef") if isinstance(ctx_or_dir, StageContext) else Path(ctx_or_dir)
+    if not (d / "cameras.json").is_file():
+        raise MissingInput(f"georef stage not done: no {d / 'cameras.json'}")
+    return pycolmap.Reconstruction(str(d / "model")), json.loads((d / "cameras.json").read_text())

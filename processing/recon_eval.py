@@ -1,0 +1,310 @@
+"""How far a reconstruction is from the synthetic vineyard's ground truth (bench and tests only).
+
+Reads ``world.json`` (format ``vinemap-world/1``) and a pass's ``truth.json`` as plain JSON, so
+``processing`` needs nothing of ``sim``. Truth of a stock: the surface of its woody skeleton (trunk and
+cordon arms as tubes), sampled uniformly per area. Since a pass sees each stock from one side only, the
+truth centroid compared with a reconstructed stock is the centroid of the half of that surface facing the
+camera lane (``visible_centroid``), voxel-downsampled like the reconstruction; the full-surface centroid
+is reported too.
+
+Stock matching: one-to-one (Hungarian) on horizontal centroid distance within ``gate_m``. A reconstructed
+stock flagged ``merged`` or ``wide`` that holds several truth stocks counts as correct for each of them
+only where they are a truth ``pair``; fragments are not stocks and count for nothing.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+
+@dataclass
+class TruthStock:
+    id: int
+    kind: str
+    row: str
+    base: np.ndarray
+    parts: list[tuple[np.ndarray, np.ndarray]]  # (centre line (K,3), radii (K,)) absolute
+
+
+def load_world(path: Path) -> dict[str, Any]:
+    p = Path(path)
+    return json.loads((p / "world.json" if p.is_dir() else p).read_text())
+
+
+def truth_stocks(world: dict[str, Any], row: str | None = None) -> list[TruthStock]:
+    out = []
+    for s in world["stocks"]:
+        if row is not None and str(s["row"]) != str(row):
+            continue
+        parts = [(np.array(s["trunk"], float), np.array(s["trunk_radii"], float))]
+        parts += [(np.array(a["points"], float), np.array(a["radii"], float)) for a in s.get("arms", [])]
+        out.append(TruthStock(int(s["id"]), str(s["kind"]), str(s["row"]), np.array(s["base"], float), parts))
+    return out
+
+
+def surface_samples(stock: TruthStock, step: float = 0.004, facing: np.ndarray | None = None, *, normals: bool = False) -> Any:
+    """Points on the tubes' surfaces about ``step`` apart; only those whose normal faces ``facing``
+    (a horizontal unit vector towards the camera lane) when given. With ``normals``: (points, normals)."""
+    pts, nrm = [], []
+    for line, radii in stock.parts:
+        for a, b, ra, rb in zip(line[:-1], line[1:], radii[:-1], radii[1:], strict=True):
+            seg = b - a
+            length = float(np.linalg.norm(seg))
+            if length < 1e-9:
+                continue
+            t = seg / length
+            ref = np.array([0.0, 0.0, 1.0]) if abs(t[2]) < 0.9 else np.array([1.0, 0.0, 0.0])
+            u = np.cross(t, ref)
+            u /= np.linalg.norm(u)
+            v = np.cross(t, u)
+            n_len = max(2, int(math.ceil(length / step)))
+            r_mean = 0.5 * (ra + rb)
+            n_ang = max(8, int(math.ceil(2 * math.pi * r_mean / step)))
+            s = (np.arange(n_len) + 0.5) / n_len
+            ang = 2 * math.pi * (np.arange(n_ang) + 0.5) / n_ang
+            S, A = np.meshgrid(s, ang, indexing="ij")
+            r = ra + (rb - ra) * S
+            normal = np.cos(A)[..., None] * u + np.sin(A)[..., None] * v
+            p = a + S[..., None] * seg + r[..., None] * normal
+            p = p.reshape(-1, 3)
+            normal = normal.reshape(-1, 3)
+            if facing is not None:
+                keep = normal @ facing > 0
+                p, normal = p[keep], normal[keep]
+            pts.append(p)
+            nrm.append(normal)
+    P = np.concatenate(pts) if pts else np.zeros((0, 3))
+    if normals:
+        return P, (np.concatenate(nrm) if nrm else np.zeros((0, 3)))
+    return P
+
+
+def voxel_centroid(points: np.ndarray, voxel: float = 0.02) -> np.ndarray:
+    keys = np.floor(points / voxel).astype(np.int64)
+    _, inv = np.unique(keys, axis=0, return_inverse=True)
+    inv = inv.ravel()
+    sums = np.zeros((inv.max() + 1, 3))
+    np.add.at(sums, inv, points)
+    counts = np.bincount(inv)
+    return (sums / counts[:, None]).mean(axis=0)
+
+
+def lane_direction(stocks: list[TruthStock], cameras: np.ndarray) -> np.ndarray:
+    """Horizontal unit vector from the row towards the camera track."""
+    c = cameras.mean(axis=0)
+    b = np.array([s.base for s in stocks]).mean(axis=0)
+    d = np.array([c[0] - b[0], c[1] - b[1], 0.0])
+    return d / np.linalg.norm(d)
+
+
+def seen_surfaces(stocks: list[TruthStock], truth: dict[str, Any], camera: dict[str, Any], ids_dir: Path, *, min_views: int = 2) -> dict[int, np.ndarray]:
+    """Per stock, its surface samples seen (facing the camera and unoccluded: the id buffer shows that
+    stock at the sample's pixel) in at least ``min_views`` images of the pass."""
+    import cv2
+
+    fx, fy, cx, cy = (float(v) for v in camera["params"][:4])
+    cx -= 0.5  # calibration files use COLMAP's pixel convention
+    cy -= 0.5
+    W, H = int(camera["width"]), int(camera["height"])
+    samples = {s.id: surface_samples(s, step=0.006, normals=True) for s in stocks}
+    counts = {k: np.zeros(len(v[0]), np.int32) for k, v in samples.items()}
+    for cam in truth["cameras"]:
+        path = Path(ids_dir) / (cam["name"] + ".png")
+        if not path.is_file():
+            path = Path(ids_dir) / (Path(cam["name"]).stem + ".png")
+        ids = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        if ids is None:
+            continue
+        sy, sx = ids.shape[0] / H, ids.shape[1] / W
+        R = np.array(cam["R_world_to_cam"], float)
+        C = np.array(cam["center"], float)
+        for sid, (P, N) in samples.items():
+            Xc = (P - C) @ R.T
+            front = (Xc[:, 2] > 0.05) & (((C - P) * N).sum(1) > 0)
+            u = (fx * Xc[:, 0] / Xc[:, 2] + cx) * sx
+            v = (fy * Xc[:, 1] / Xc[:, 2] + cy) * sy
+            ok = front & (u >= 0) & (u <= ids.shape[1] - 1) & (v >= 0) & (v <= ids.shape[0] - 1)
+            ui, vi = np.round(u[ok]).astype(int), np.round(v[ok]).astype(int)
+            hit = np.zeros(len(P), bool)
+            hit[np.nonzero(ok)[0]] = ids[vi, ui] == sid
+            counts[sid] += hit
+    return {sid: samples[sid][0][counts[sid] >= min_views] for sid in samples}
+
+
+@dataclass
+class TruthCentroids:
+    visible: dict[int, np.ndarray]
+    full: dict[int, np.ndarray]
+    kinds: dict[int, str]
+    base: dict[int, np.ndarray]
+
+
+def truth_centroids(stocks: list[TruthStock], facing: np.ndarray, voxel: float = 0.02, seen: dict[int, np.ndarray] | None = None) -> TruthCentroids:
+    """Centroids per stock: ``visible`` is the seen surface's where ``seen`` is given (and not empty),
+    else the half surface facing the lane; ``full`` the whole skeleton surface's."""
+    vis, full, kinds, base = {}, {}, {}, {}
+    for s in stocks:
+        pts = seen.get(s.id) if seen is not None else None
+        if pts is None or len(pts) < 20:
+            pts = surface_samples(s, facing=facing)
+        vis[s.id] = voxel_centroid(pts, voxel)
+        full[s.id] = surface_samples(s).mean(axis=0)
+        kinds[s.id] = s.kind
+        base[s.id] = s.base
+    return TruthCentroids(vis, full, kinds, base)
+
+
+def surface_distance(points: np.ndarray, stocks: list[TruthStock], step: float = 0.002) -> np.ndarray:
+    """Distance of each point to the nearest truth tube surface (|p - centre line| - radius)."""
+    from scipy.spatial import cKDTree
+
+    cl, rad = [], []
+    for s in stocks:
+        for line, radii in s.parts:
+            for a, b, ra, rb in zip(line[:-1], line[1:], radii[:-1], radii[1:], strict=True):
+                n = max(2, int(math.ceil(np.linalg.norm(b - a) / step)))
+                t = np.linspace(0.0, 1.0, n)[:, None]
+                cl.append(a + t * (b - a))
+                rad.append(ra + t[:, 0] * (rb - ra))
+    C = np.concatenate(cl)
+    R = np.concatenate(rad)
+    d, i = cKDTree(C).query(points, k=1)
+    return np.abs(d - R[i])
+
+
+# -- stocks ---------------------------------------------------------------------------------------------
+@dataclass
+class StockScore:
+    matched: dict[int, int]  # predicted index -> truth id
+    errors_m: list[float]  # 3D centroid errors of matched pairs (visible-surface truth)
+    errors_full_m: list[float]  # vs the full-surface centroid
+    errors_xy_m: list[float]
+    base_errors_m: list[float]
+    recall: float
+    precision: float
+    truth_count: int
+    predicted_count: int
+    merged_ok: int = 0
+    merged_wrong: int = 0
+    unmatched_truth: list[int] = field(default_factory=list)
+    unmatched_pred: list[int] = field(default_factory=list)
+
+    def summary(self) -> dict[str, Any]:
+        e = np.array(self.errors_m) if self.errors_m else np.array([np.nan])
+        ef = np.array(self.errors_full_m) if self.errors_full_m else np.array([np.nan])
+        eb = np.array(self.base_errors_m) if self.base_errors_m else np.array([np.nan])
+        return {
+            "truth_stocks": self.truth_count,
+            "predicted_stocks": self.predicted_count,
+            "recall": round(self.recall, 4),
+            "precision": round(self.precision, 4),
+            "centroid_err_median_m": round(float(np.median(e)), 4),
+            "centroid_err_p95_m": round(float(np.percentile(e, 95)), 4),
+            "centroid_err_max_m": round(float(np.max(e)), 4),
+            "full_centroid_err_median_m": round(float(np.median(ef)), 4),
+            "base_err_median_m": round(float(np.median(eb)), 4),
+            "merged_ok": self.merged_ok,
+            "merged_wrong": self.merged_wrong,
+            "unmatched_truth": self.unmatched_truth,
+            "unmatched_pred": self.unmatched_pred,
+        }
+
+
+def score_stocks(pred: list[dict[str, Any]], truth: TruthCentroids, truth_ids: list[int], *, gate_m: float = 0.25, offset: np.ndarray | None = None) -> StockScore:
+    """Match predicted stocks (``stocks.json`` entries, absolute ``centroid``) to the truth stocks
+    ``truth_ids``; ``offset`` is added to the predictions first (e.g. a rigid fit's effect)."""
+    from scipy.optimize import linear_sum_assignment
+
+    P = np.array([p["centroid"] for p in pred], float).reshape(-1, 3)
+    if offset is not None:
+        P = P + offset
+    T = np.array([truth.visible[i] for i in truth_ids]).reshape(-1, 3)
+    matched: dict[int, int] = {}
+    if len(P) and len(T):
+        D = np.linalg.norm(P[:, None, :2] - T[None, :, :2], axis=2)
+        r, c = linear_sum_assignment(np.where(gate_m > D, D, 1e3))
+        for i, j in zip(r, c, strict=True):
+            if D[i, j] < gate_m:
+                matched[int(i)] = truth_ids[j]
+    got = set(matched.values())
+    merged_ok = merged_wrong = 0
+    extra_ok: set[int] = set()
+    for i, p in enumerate(pred):  # a merged stock may stand for its unmatched pair partner
+        if not ({"merged", "wide"} & set(p.get("flags", []))) or i not in matched:
+            continue
+        tid = matched[i]
+        partners = [t for t in truth_ids if t not in got and t != tid and np.linalg.norm(T[truth_ids.index(t), :2] - P[i, :2]) < gate_m + 0.2]
+        if partners and truth.kinds[tid] == "pair" and all(truth.kinds[t] == "pair" for t in partners):
+            merged_ok += 1
+            extra_ok.update(partners)
+        elif partners:
+            merged_wrong += 1
+    tp_truth = len(got) + len(extra_ok)
+    errors = [float(np.linalg.norm(P[i] - truth.visible[t])) for i, t in matched.items()]
+    errors_full = [float(np.linalg.norm(P[i] - truth.full[t])) for i, t in matched.items()]
+    errors_xy = [float(np.linalg.norm(P[i, :2] - truth.visible[t][:2])) for i, t in matched.items()]
+    base_err = []
+    for i, t in matched.items():
+        b = np.array(pred[i]["base"], float) + (offset if offset is not None else 0.0)
+        base_err.append(float(np.linalg.norm(b - truth.base[t])))
+    return StockScore(
+        matched=matched,
+        errors_m=errors,
+        errors_full_m=errors_full,
+        errors_xy_m=errors_xy,
+        base_errors_m=base_err,
+        recall=tp_truth / max(1, len(truth_ids)),
+        precision=len(matched) / max(1, len(pred)),
+        truth_count=len(truth_ids),
+        predicted_count=len(pred),
+        merged_ok=merged_ok,
+        merged_wrong=merged_wrong,
+        unmatched_truth=[t for t in truth_ids if t not in got and t not in extra_ok],
+        unmatched_pred=[i for i in range(len(pred)) if i not in matched],
+    )
+
+
+def rigid_fit(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(R, t) minimising |R src + t - dst| (Kabsch, no scale)."""
+    cs, cd = src.mean(axis=0), dst.mean(axis=0)
+    U, _, Vt = np.linalg.svd((src - cs).T @ (dst - cd))
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
+    R = Vt.T @ D @ U.T
+    return R, cd - R @ cs
+
+
+def rigid_residuals(pred: list[dict[str, Any]], truth: TruthCentroids, score: StockScore) -> dict[str, float]:
+    """Centroid errors after the best rigid fit of the matched predictions onto the truth."""
+    idx = sorted(score.matched)
+    if len(idx) < 3:
+        return {"rigid_err_median_m": float("nan")}
+    P = np.array([pred[i]["centroid"] for i in idx], float)
+    T = np.array([truth.visible[score.matched[i]] for i in idx])
+    R, t = rigid_fit(P, T)
+    e = np.linalg.norm(P @ R.T + t - T, axis=1)
+    return {
+        "rigid_err_median_m": round(float(np.median(e)), 4),
+        "rigid_err_p95_m": round(float(np.percentile(e, 95)), 4),
+        "rigid_rotation_deg": round(float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1)))), 3),
+        "rigid_shift_m": round(float(np.linalg.norm(t + (R - np.eye(3)) @ P.mean(axis=0))), 3),
+    }
+
+
+def camera_errors(cameras: dict[str, Any], truth: dict[str, Any]) -> dict[str, float]:
+    """Registered share and position errors of the cameras (georef cameras.json vs truth.json)."""
+    tc = {c["name"]: np.array(c["center"], float) for c in truth["cameras"]}
+    errs = [np.linalg.norm(np.array(c["center"]) - tc[c["name"]]) for c in cameras["cameras"] if c.get("registered") and "center" in c and c["name"] in tc]
+    reg = sum(1 for c in cameras["cameras"] if c.get("registered"))
+    return {
+        "images": len(tc),
+        "registered": reg,
+        "registered_share": round(reg / max(1, len(tc)), 4),
+        "camera_err_median_m": round(float(np.median(errs)), 4) if errs else float("nan"),
+        "camera_err_p95_m": round(float(np.percentile(errs, 95)), 4) if errs else float("nan"),
+    }

@@ -1,0 +1,305 @@
+"""Stocks stage: the dense stock points split into ordered stocks, each with its descriptors.
+
+1. Voxel-downsample (``settings.voxel_m``, 2 cm): Open3D's DBSCAN memory grows with neighbours per point.
+2. DBSCAN (Open3D ``cluster_dbscan``, ``settings.dbscan_eps_m`` = 0.30 m as the paper).
+3. A cluster holding several trunks (neighbours joined by their cordon arms, or a pair grown close
+   together) is split: the lower part of the cluster is clustered again at trunk scale; two or more
+   trunks standing apart split it at the midpoints between them along the row. Trunks too close to be
+   told apart (a pair) keep one stock flagged ``merged``; stocks split from a cluster whose trunks stand
+   closer than ``PAIR_M`` are flagged ``pair``.
+4. A cluster that does not reach down to the ground line of the row (a piece of arm cut off by leaves)
+   is a ``fragment``: listed apart, attached to the nearest stock's record, never counted as a stock.
+5. Stocks are ordered along the row axis (the camera track's direction) and numbered from 1.
+
+Descriptors per stock: centroid (of the voxel points), base point (foot of the trunk), height above the
+base, principal axis, dense point count, extent along the row, flags.
+
+Output ``work_dir/stocks/``: ``stocks.ply`` (voxel points in the geo CRS, double, ``stock_id`` per point)
+and ``stocks.json`` (written last).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from processing.context import MissingInput, StageContext, StageError
+from processing.plyio import write_ply
+
+logger = logging.getLogger(__name__)
+
+MIN_CLUSTER_VOXELS = 15  # smaller clusters are noise
+TRUNK_EPS_M = 0.05  # DBSCAN radius for trunks within a cluster's lower part
+TRUNK_ZONE_M = 0.30  # height of the lower part searched for trunks
+MIN_TRUNK_VOXELS = 6
+MIN_TRUNK_SPLIT_M = 0.10  # trunks closer than this (centre to centre) cannot be told apart
+PAIR_M = 0.35  # trunks closer than this are a pair (two stocks grown close together)
+FRAGMENT_LIFT_M = 0.20  # a cluster whose lowest point is this far above the ground line is a fragment
+
+
+class StocksError(StageError):
+    """The stocks cannot be made from the dense points."""
+
+
+@dataclass
+class StockRecord:
+    id: int
+    centroid: list[float]  # local frame
+    base: list[float]
+    height_m: float
+    axis: list[float]  # unit, pointing up
+    points: int  # dense points
+    voxels: int
+    along_m: float  # centroid position along the row axis
+    extent_along_m: float
+    trunks: int
+    flags: list[str] = field(default_factory=list)
+    fragments: list[int] = field(default_factory=list)
+
+
+# -- geometry helpers -------------------------------------------------------------------------------------
+def voxel_downsample(points: np.ndarray, voxel: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(voxel centroids (M,3), voxel index of each point (N,), points per voxel (M,))."""
+    keys = np.floor(points / voxel).astype(np.int64)
+    _, inverse, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+    inverse = inverse.ravel()
+    sums = np.zeros((len(counts), 3))
+    np.add.at(sums, inverse, points)
+    return sums / counts[:, None], inverse, counts
+
+
+def dbscan(points: np.ndarray, eps: float, min_points: int) -> np.ndarray:
+    import open3d as o3d
+
+    if len(points) == 0:
+        return np.zeros(0, np.int64)
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.ascontiguousarray(points, dtype=np.float64)))
+    return np.asarray(pc.cluster_dbscan(eps=eps, min_points=min_points, print_progress=False), dtype=np.int64)
+
+
+def row_axis(points: np.ndarray, track: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    """(origin (3,), horizontal unit direction (3,)) of the row: the camera track's, else the points'."""
+    src = track if track is not None and len(track) >= 2 else points
+    xy = src[:, :2] - src[:, :2].mean(axis=0)
+    _, _, vt = np.linalg.svd(xy, full_matrices=False)
+    d = np.array([vt[0, 0], vt[0, 1], 0.0])
+    if track is not None and len(track) >= 2 and (track[-1, :2] - track[0, :2]) @ d[:2] < 0:
+        d = -d  # along the driving direction
+    origin = src[0] if track is not None and len(track) >= 2 else src.mean(axis=0)
+    return np.asarray(origin, float), d / np.linalg.norm(d)
+
+
+def principal_axis(points: np.ndarray) -> np.ndarray:
+    if len(points) < 3:
+        return np.array([0.0, 0.0, 1.0])
+    _, _, vt = np.linalg.svd(points - points.mean(axis=0), full_matrices=False)
+    a = vt[0]
+    return a if a[2] >= 0 else -a
+
+
+# -- clustering -------------------------------------------------------------------------------------------
+def find_trunks(vox: np.ndarray, s: np.ndarray) -> list[tuple[float, np.ndarray]]:
+    """Trunks in the lower part of one cluster: [(along-row position, member indices)] sorted along."""
+    zmin = np.percentile(vox[:, 2], 1)
+    lower = np.nonzero(vox[:, 2] < zmin + TRUNK_ZONE_M)[0]
+    if len(lower) < MIN_TRUNK_VOXELS:
+        return [(float(np.median(s)), np.arange(len(vox)))]
+    lab = dbscan(vox[lower], TRUNK_EPS_M, 4)
+    trunks = []
+    for k in range(lab.max() + 1 if len(lab) else 0):
+        idx = lower[lab == k]
+        if len(idx) >= MIN_TRUNK_VOXELS:
+            trunks.append((float(np.median(s[idx])), idx))
+    if not trunks:
+        return [(float(np.median(s)), np.arange(len(vox)))]
+    trunks.sort(key=lambda t: t[0])
+    # trunk pieces closer than MIN_TRUNK_SPLIT_M are one trunk
+    merged: list[tuple[float, np.ndarray]] = [trunks[0]]
+    for pos, idx in trunks[1:]:
+        if pos - merged[-1][0] < MIN_TRUNK_SPLIT_M:
+            allidx = np.concatenate([merged[-1][1], idx])
+            merged[-1] = (float(np.median(s[allidx])), allidx)
+        else:
+            merged.append((pos, idx))
+    return merged
+
+
+@dataclass
+class Cluster:
+    members: np.ndarray  # voxel indices
+    trunks: int
+    flags: list[str]
+
+
+def split_clusters(vox: np.ndarray, labels: np.ndarray, s: np.ndarray) -> list[Cluster]:
+    """DBSCAN clusters, those holding several trunks split at the midpoints between them."""
+    out: list[Cluster] = []
+    for k in range(labels.max() + 1 if len(labels) else 0):
+        idx = np.nonzero(labels == k)[0]
+        if len(idx) < MIN_CLUSTER_VOXELS:
+            continue
+        trunks = find_trunks(vox[idx], s[idx])
+        if len(trunks) == 1:
+            out.append(Cluster(idx, 1, []))
+            continue
+        pos = np.array([t[0] for t in trunks])
+        cuts = 0.5 * (pos[1:] + pos[:-1])
+        part = np.searchsorted(cuts, s[idx])
+        for j in range(len(trunks)):
+            members = idx[part == j]
+            if len(members) == 0:
+                continue
+            near = [abs(pos[j] - pos[m]) for m in (j - 1, j + 1) if 0 <= m < len(pos)]
+            flags = ["split"] + (["pair"] if near and min(near) < PAIR_M else [])
+            out.append(Cluster(members, 1, flags))
+    return out
+
+
+def ground_line(bases_s: np.ndarray, bases_z: np.ndarray) -> tuple[float, float]:
+    """Robust line z = a + b*s through the stocks' lowest points (least squares, then trimmed)."""
+    if len(bases_s) == 0:
+        return 0.0, 0.0
+    if len(bases_s) < 3:
+        return float(np.min(bases_z)), 0.0
+    A = np.column_stack([np.ones_like(bases_s), bases_s])
+    keep = np.ones(len(bases_s), bool)
+    coef = np.array([np.median(bases_z), 0.0])
+    for _ in range(3):
+        coef, *_ = np.linalg.lstsq(A[keep], bases_z[keep], rcond=None)
+        r = bases_z - A @ coef
+        mad = np.median(np.abs(r[keep] - np.median(r[keep]))) + 1e-3
+        keep = np.abs(r) < max(3.0 * 1.4826 * mad, 0.05)
+        if keep.sum() < 2:
+            break
+    return float(coef[0]), float(coef[1])
+
+
+def make_stocks(points: np.ndarray, *, voxel_m: float = 0.02, eps_m: float = 0.30, track: np.ndarray | None = None) -> tuple[list[StockRecord], list[StockRecord], dict[str, Any], np.ndarray, np.ndarray]:
+    """(stocks, fragments, row info, voxel points, voxel stock ids (0 = none)) of dense points (local)."""
+    if len(points) == 0:
+        raise StocksError("no dense points to make stocks from")
+    vox, inverse, counts = voxel_downsample(points, voxel_m)
+    labels = dbscan(vox, eps_m, 5)
+    origin, d = row_axis(vox, track)
+    s = (vox - origin) @ d
+    clusters = split_clusters(vox, labels, s)
+    zmins = np.array([np.percentile(vox[c.members, 2], 1) for c in clusters])
+    spos = np.array([np.median(s[c.members]) for c in clusters])
+    big = np.array([len(c.members) for c in clusters]) >= np.median([len(c.members) for c in clusters]) * 0.5 if clusters else np.zeros(0, bool)
+    a, b = ground_line(spos[big], zmins[big]) if big.any() else ground_line(spos, zmins)
+    lift = zmins - (a + b * spos) if clusters else np.zeros(0)
+    is_frag = lift > FRAGMENT_LIFT_M
+    order = np.argsort(spos, kind="stable")
+    stocks: list[StockRecord] = []
+    frags: list[StockRecord] = []
+    ids = np.zeros(len(vox), np.int64)
+    for k in order:
+        c = clusters[k]
+        P = vox[c.members]
+        npts = int(counts[c.members].sum())
+        zb = float(np.percentile(P[:, 2], 1))
+        foot = P[P[:, 2] < zb + 0.10]
+        base = [float(foot[:, 0].mean()), float(foot[:, 1].mean()), zb]
+        ss = s[c.members]
+        rec = StockRecord(
+            id=0, centroid=P.mean(axis=0).tolist(), base=base, height_m=float(np.percentile(P[:, 2], 99) - zb),
+            axis=principal_axis(P).tolist(), points=npts, voxels=len(P), along_m=float(np.median(ss)),
+            extent_along_m=float(np.percentile(ss, 99) - np.percentile(ss, 1)), trunks=c.trunks, flags=list(c.flags),
+        )
+        if is_frag[k]:
+            rec.flags.append("fragment")
+            rec.id = -(len(frags) + 1)
+            frags.append(rec)
+        else:
+            rec.id = len(stocks) + 1
+            stocks.append(rec)
+            ids[c.members] = rec.id
+    _flag_merged(stocks)
+    for f in frags:  # attach each fragment to the nearest stock along the row
+        if stocks:
+            near = min(stocks, key=lambda r: abs(r.along_m - f.along_m))
+            near.fragments.append(f.id)
+    row = {"origin_local": origin.tolist(), "direction": d.tolist(), "ground_line": {"z0": a, "slope": b}}
+    return stocks, frags, row, vox, ids
+
+
+def _flag_merged(stocks: list[StockRecord]) -> None:
+    """A stock much wider along the row than the others holds trunks too close to split: ``merged``."""
+    single = [r.extent_along_m for r in stocks if "split" not in r.flags]
+    if len(single) < 3:
+        return
+    typical = float(np.median(single))
+    for r in stocks:
+        if r.trunks == 1 and "split" not in r.flags and r.extent_along_m > 1.8 * typical and r.extent_along_m > 0.6:
+            r.flags.append("wide")
+
+
+# -- the stage --------------------------------------------------------------------------------------------
+def run(ctx: StageContext) -> Path:
+    """Stocks of the dense points; returns ``work_dir/stocks``."""
+    from processing.dense import read_dense
+
+    out = ctx.stage_dir("stocks")
+    if (out / "stocks.json").is_file() and (out / "stocks.ply").is_file():
+        logger.info("stocks: already done in %s", out)
+        return out
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    points, dense = read_dense(ctx)
+    track = _track(ctx)
+    voxel = float(getattr(ctx.settings, "voxel_m", 0.02))
+    eps = float(getattr(ctx.settings, "dbscan_eps_m", 0.30))
+    stocks, frags, row, vox, ids = make_stocks(points, voxel_m=voxel, eps_m=eps, track=track)
+    origin = np.asarray(dense["origin"], float) if dense.get("origin") is not None else np.zeros(3)
+    keep = ids > 0
+    write_ply(out / "stocks.ply", vox[keep] + origin, ids[keep])
+
+    def world(v: list[float]) -> list[float]:
+        return (np.asarray(v) + origin).tolist()
+
+    def entry(r: StockRecord) -> dict[str, Any]:
+        e = asdict(r)
+        e["centroid_local"], e["base_local"] = e["centroid"], e["base"]
+        e["centroid"], e["base"] = world(r.centroid), world(r.base)
+        return e
+
+    doc = {
+        "crs": dense.get("crs"),
+        "origin": origin.tolist() if dense.get("origin") is not None else None,
+        "voxel_m": voxel,
+        "dbscan_eps_m": eps,
+        "row": row,
+        "stocks": [entry(r) for r in stocks],
+        "fragments": [entry(r) for r in frags],
+        "dense_points": int(len(points)),
+        "voxels": int(len(vox)),
+        "seconds": time.perf_counter() - t0,
+    }
+    (out / "stocks.json.part").write_text(json.dumps(doc, indent=1) + "\n")
+    (out / "stocks.json.part").replace(out / "stocks.json")
+    logger.info("stocks: %d stocks, %d fragments from %d dense points", len(stocks), len(frags), len(points))
+    ctx.report(1.0, f"{len(stocks)} stocks")
+    return out
+
+
+def _track(ctx: StageContext) -> np.ndarray | None:
+    path = ctx.stage_dir("georef") / "cameras.json"
+    if not path.is_file():
+        return None
+    cams = json.loads(path.read_text())["cameras"]
+    pts = [c["center_local"] for c in cams if c.get("registered")]
+    return np.array(pts, float) if len(pts) >= 2 else None
+
+
+def read_stocks(path: Path) -> dict[str, Any]:
+    p = Path(path)
+    p = p / "stocks.json" if p.is_dir() else p
+    if not p.is_file():
+        raise MissingInput(f"no stocks file {p}")
+    return json.loads(p.read_text())

@@ -1,0 +1,217 @@
+"""Georef levelling and fit, dense geometry and flow, stock clustering: each on data made here."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from processing import dense, georef, stocks
+
+
+def _rot(axis: str, deg: float | list[float]) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_euler(axis, deg, degrees=True).as_matrix()
+
+
+# -- georef ---------------------------------------------------------------------------------------------
+def _row_track(n: int = 40) -> np.ndarray:
+    """A straight, slightly climbing row at 25 degrees from east (local frame, metres)."""
+    s = np.arange(n) * 0.5
+    d = np.array([math.cos(math.radians(25)), math.sin(math.radians(25)), 0.03])
+    return s[:, None] * d + np.array([3.0, -2.0, 0.5])
+
+
+def test_levelled_fit_recovers_the_similarity_and_keeps_the_roll() -> None:
+    rng = np.random.default_rng(1)
+    world = _row_track()
+    # the model: world moved by an arbitrary similarity (tilted by 40 degrees about the row axis: the roll a
+    # free Sim3 cannot see on a collinear track)
+    R_true = _rot("x", 40.0) @ _rot("z", -70.0)
+    s_true, t_true = 0.37, np.array([4.0, -1.0, 2.0])
+    model = (world - t_true) @ R_true / s_true  # so that world = s R model + t
+    up_model = R_true.T @ np.array([0.0, 0.0, 1.0])  # what levelling finds
+    noisy = world + rng.normal(0, 0.02, world.shape)
+    obs = [georef.Observation(m, w, 0.02, 0.03, "camera", str(i)) for i, (m, w) in enumerate(zip(model, noisy, strict=True))]
+    obs[5].world = obs[5].world + np.array([3.0, -2.0, 1.0])  # one wild fix
+    sim, info = georef.fit_levelled(obs, up_model, level_sigma_deg=0.5)
+    assert sim.scale == pytest.approx(s_true, rel=0.003)
+    err = np.linalg.norm(sim.apply(model) - world, axis=1)
+    assert np.median(err) < 0.01 and err.max() < 0.03, err
+    # the attitude is right, the roll about the row included
+    ang = math.degrees(math.acos(np.clip((np.trace(sim.R @ R_true.T) - 1) / 2, -1, 1)))
+    assert ang < 0.3
+    assert info["observations"] == {"camera": 40, "gcp": 0}
+
+
+def test_fit_needs_two_points() -> None:
+    with pytest.raises(georef.GeorefError, match="at least 2"):
+        georef.fit_levelled([georef.Observation(np.zeros(3), np.zeros(3), 1, 1, "camera", "a")], np.array([0, 0, 1.0]))
+
+
+def test_rotation_to_z() -> None:
+    for up in ([0, 0, 1.0], [0, 0, -1.0], [1.0, 2.0, 0.3], [0, 1.0, 0]):
+        u = np.array(up) / np.linalg.norm(up)
+        R = georef.rotation_to_z(u)
+        np.testing.assert_allclose(R @ u, [0, 0, 1], atol=1e-12)
+        np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-12)
+
+
+def _reconstruction(poses: list[tuple[np.ndarray, np.ndarray]], points: np.ndarray) -> object:
+    import pycolmap
+
+    rec = pycolmap.Reconstruction()
+    rec.add_camera_with_trivial_rig(pycolmap.Camera(model="PINHOLE", width=640, height=480, params=[500, 500, 320, 240], camera_id=1))
+    for i, (R, C) in enumerate(poses):
+        im = pycolmap.Image(name=f"img_{i}.jpg", camera_id=1, image_id=i + 1)
+        rec.add_image_with_trivial_frame(im, pycolmap.Rigid3d(pycolmap.Rotation3d(R), -R @ C))
+    for p in points:
+        rec.add_point3D(p, pycolmap.Track())
+    return rec
+
+
+def _xmp_image(path: Path, pitch: float, roll: float) -> None:
+    path.write_bytes(b"\xff\xd8" + f'<x:xmpmeta><rdf:Description Camera:Yaw="10.0" Camera:Pitch="{pitch:.6f}" Camera:Roll="{roll:.6f}"/></x:xmpmeta>'.encode())
+
+
+def test_levelling_by_camera_angles_and_by_ground(tmp_path: Path) -> None:
+    """A sideways camera pitched 15 degrees down over a ground tilted 3 degrees across the row: the angle
+    values level the model exactly, the ground plane only to the terrain's tilt."""
+    rng = np.random.default_rng(0)
+    # world: cameras along +x at 1.1 m, looking +y (the row), pitched down 15 degrees
+    look = np.array([0.0, math.cos(math.radians(15)), -math.sin(math.radians(15))])
+    x = np.array([1.0, 0.0, 0.0])
+    R_w2c = np.stack([x, np.cross(look, x), look])  # rows: camera x, y, z in world
+    centres = [np.array([0.5 * k, 0.0, 1.1]) for k in range(12)]
+    tilt = math.radians(3.0)  # ground rises across the row (towards +y)
+    gx, gy = rng.uniform(0, 6, 800), rng.uniform(0.3, 5, 800)
+    ground = np.column_stack([gx, gy, gy * math.tan(tilt)])
+    # the model is the world rotated (what SfM gives): levelling must undo it
+    Rm = _rot("xyz", [20.0, -35.0, 50.0])
+    poses = [(R_w2c @ Rm.T, Rm @ c) for c in centres]
+    rec = _reconstruction(poses, ground @ Rm.T)
+    for i in range(len(poses)):
+        _xmp_image(tmp_path / f"img_{i}.jpg", -15.0 + rng.normal(0, 0.3), rng.normal(0, 0.3))
+    up_true = Rm @ np.array([0.0, 0.0, 1.0])
+    up, info = georef.level(rec, tmp_path, "auto")
+    assert info["method"] == "imu" and info["imu_images"] == 12
+    assert math.degrees(math.acos(min(1.0, up @ up_true))) < 0.3
+    g, ginfo = georef.level(rec, tmp_path, "ground")
+    assert ginfo["method"] == "ground"
+    assert math.degrees(math.acos(min(1.0, g @ up_true))) == pytest.approx(3.0, abs=0.3)
+    m, _ = georef.level(rec, tmp_path / "none", "mount")  # y axes only: off by the mount's 15 degrees
+    assert math.degrees(math.acos(min(1.0, m @ up_true))) == pytest.approx(15.0, abs=0.1)
+    with pytest.raises(georef.GeorefError, match="no camera angle"):
+        georef.level(rec, tmp_path / "none", "imu")
+
+
+# -- dense ----------------------------------------------------------------------------------------------
+def _view(name: str, C: np.ndarray, K: np.ndarray) -> dense.View:
+    R = np.array([[1.0, 0, 0], [0, 0, -1.0], [0, 1.0, 0]])  # looking +y, image y down = world -z
+    return dense.View(name, K, R, -R @ C, (320, 240), np.zeros(4))
+
+
+def test_triangulation_and_epipolar_geometry() -> None:
+    K = np.array([[250.0, 0, 159.5], [0, 250.0, 119.5], [0, 0, 1]])
+    a, b = _view("a", np.zeros(3), K), _view("b", np.array([0.5, 0, 0]), K)
+    X = np.array([[0.2, 1.5, 0.1], [-0.3, 2.5, -0.4], [0.6, 1.2, 0.3]])
+    xa, _ = a.project(X)
+    xb, _ = b.project(X)
+    P, ang = dense.triangulate_midpoint(a, b, xa, xb)
+    np.testing.assert_allclose(P, X, atol=1e-9)
+    assert np.all(ang > 5)
+    F = dense.fundamental(a, b)
+    np.testing.assert_allclose(dense.epipolar_distance(F, xa, xb), 0, atol=1e-9)
+    assert dense.epipolar_distance(F, xa, xb + [0, 3.0])[0] == pytest.approx(3.0, rel=0.01)
+    np.testing.assert_allclose(a.backproject(xa, a.project(X)[1]), X, atol=1e-9)
+
+
+def test_flow_points_of_a_textured_board_lie_on_it() -> None:
+    """Two views of a textured vertical board 1.5 m away, 0.3 m apart: every kept point is on the board."""
+    import cv2
+
+    rng = np.random.default_rng(3)
+    tex = cv2.GaussianBlur((rng.random((600, 600)) * 255).astype(np.uint8), (0, 0), 2.0)
+    tex = cv2.resize(tex, (1200, 1200), interpolation=cv2.INTER_CUBIC)
+    K = np.array([[250.0, 0, 159.5], [0, 250.0, 119.5], [0, 0, 1]])
+    views = [_view(f"v{i}", np.array([0.3 * i, 0, 0]), K) for i in range(3)]
+    frames = []
+    for v in views:  # board y = 1.5, x in [-1, 2], z in [-1, 1]: texture pixel = 400 px per metre
+        ys, xs = np.mgrid[0:240, 0:320].astype(np.float64)
+        rays = np.stack([xs, ys, np.ones_like(xs)], -1).reshape(-1, 3) @ np.linalg.inv(K).T @ v.R
+        C = v.centre
+        t = (1.5 - C[1]) / rays[:, 1]
+        P = C + rays * t[:, None]
+        mx = ((P[:, 0] + 1.0) * 400).reshape(240, 320).astype(np.float32)
+        my = ((1.0 - P[:, 2]) * 400 * 1.5).reshape(240, 320).astype(np.float32)
+        img = cv2.remap(tex, mx, my, cv2.INTER_LINEAR)
+        mask = np.zeros((240, 320), bool)
+        mask[40:200, 60:260] = True  # a "stock" region
+        v.sparse = np.array([[160.0, 120.0, 1.5]] * 10)
+        frames.append(dense.Frame(v, img, cv2.cvtColor(img, cv2.COLOR_GRAY2BGR), mask, dense.prior_depth(v, mask, None)))
+    pps = [dense.pair_points(frames[i], frames[i + 1], dense.pair_flow(frames[i], frames[i + 1], i, i + 1)) for i in range(2)]
+    ok = dense.consistent(pps[0], None, pps[1])
+    P = pps[0].X[ok]
+    assert len(P) > 5000
+    assert np.median(np.abs(P[:, 1] - 1.5)) < 0.003 and np.abs(P[:, 1] - 1.5).max() < 0.05
+
+
+def test_row_plane_and_prior_depth() -> None:
+    K = np.array([[250.0, 0, 159.5], [0, 250.0, 119.5], [0, 0, 1]])
+    v = _view("a", np.zeros(3), K)
+    z = dense.prior_depth(v, np.ones((240, 320), bool), (np.array([0.0, 1.0, 0.0]), 1.5))
+    assert z[120, 160] == pytest.approx(1.5, abs=1e-6) and z[0, 0] == pytest.approx(1.5, abs=1e-6)
+
+
+# -- stocks ---------------------------------------------------------------------------------------------
+def _tube(rng: np.random.Generator, a: np.ndarray, b: np.ndarray, r: float, n: int) -> np.ndarray:
+    t = rng.random(n)
+    ang = rng.uniform(-math.pi / 2, math.pi / 2, n)  # the half facing the camera (-y)
+    axis = b - a
+    u = np.cross(axis, [0, 0, 1.0]) if abs(axis[2]) < 0.9 * np.linalg.norm(axis) else np.array([1.0, 0, 0])
+    u /= np.linalg.norm(u)
+    w = np.cross(axis / np.linalg.norm(axis), u)
+    if w[1] > 0:
+        w = -w
+    return a + t[:, None] * axis + r * (np.sin(ang)[:, None] * u + np.cos(ang)[:, None] * w)
+
+
+def _stock(rng: np.random.Generator, x: float, height: float = 0.7, arms: tuple[float, float] = (0.3, 0.3)) -> np.ndarray:
+    foot = np.array([x, 0.0, 0.0])
+    head = np.array([x, 0.0, height])
+    parts = [_tube(rng, foot, head, 0.045, 6000)]
+    for side, length in zip((-1, 1), arms, strict=True):
+        if length > 0:
+            parts.append(_tube(rng, head, head + [side * length, 0, 0.02], 0.025, int(4000 * length)))
+    return np.concatenate(parts)
+
+
+def test_stocks_are_split_flagged_and_ordered() -> None:
+    rng = np.random.default_rng(7)
+    pts = np.concatenate([
+        _stock(rng, 0.0, arms=(0.3, 0.4)),
+        _stock(rng, 1.1, arms=(0.5, 0.3)),  # its arm reaches within 0.25 m of the previous one's: DBSCAN joins them
+        _stock(rng, 2.2 + 0.45 + 0.2),  # alone
+        _stock(rng, 4.0, height=0.6, arms=(0.2, 0.0)),  # a pair, 0.24 m apart
+        _stock(rng, 4.24, height=0.65, arms=(0.0, 0.2)),
+        _stock(rng, 5.6, height=0.3, arms=(0.0, 0.0)),  # young
+        _tube(rng, np.array([6.15, 0.0, 0.55]), np.array([6.4, 0.0, 0.56]), 0.02, 400),  # an arm piece in the air
+        _stock(rng, 7.0, arms=(0.0, 0.3)),
+    ])
+    track = np.column_stack([np.linspace(-1, 8, 20), np.full(20, -1.5), np.full(20, 1.1)])
+    recs, frags, row, vox, ids = stocks.make_stocks(pts, voxel_m=0.02, eps_m=0.30, track=track)
+    xs = [r.base[0] for r in recs]
+    assert len(recs) == 7, [(round(x, 2), r.flags) for x, r in zip(xs, recs, strict=True)]
+    np.testing.assert_allclose(xs, [0.0, 1.1, 2.85, 4.0, 4.24, 5.6, 7.0], atol=0.05)
+    assert [r.id for r in recs] == list(range(1, 8))
+    assert "split" in recs[0].flags and "split" in recs[1].flags and not recs[2].flags
+    assert "pair" in recs[3].flags and "pair" in recs[4].flags
+    assert recs[5].height_m == pytest.approx(0.3, abs=0.03)
+    assert len(frags) == 1 and frags[0].flags == ["fragment"] and frags[0].id in recs[-2].fragments + recs[-1].fragments
+    assert row["direction"][0] > 0.99
+    assert set(np.unique(ids)) == set(range(0, 8))
+    with pytest.raises(stocks.StocksError):
+        stocks.make_stocks(np.zeros((0, 3)))
