@@ -31,6 +31,7 @@ import json
 import logging
 import math
 import sqlite3
+import sys
 import threading
 import time
 import uuid as uuidlib
@@ -272,6 +273,7 @@ class Daemon:
         self.policy = self._new_policy()
         self.latencies: deque[float] = deque(maxlen=100_000)  # trigger -> committed, seconds
         self.lateness: deque[float] = deque(maxlen=100_000)  # due -> trigger sent, seconds
+        self.phases: deque[tuple[float, float, float]] = deque(maxlen=100_000)  # capture, readings, commit
         self.geotag_enabled = self.settings.geotag
         self._max_span_s = 2 * self.settings.fix_timeout_s  # no interpolation across a fix loss
         self.fix_lost = False
@@ -295,6 +297,9 @@ class Daemon:
         if self._started:
             return self
         self._started = True
+        # the trigger loop must get the interpreter back fast from the downloader and the GNSS parser:
+        # hand the GIL over every 1 ms instead of 5
+        sys.setswitchinterval(min(sys.getswitchinterval(), 0.001))
         self.data_dir.mkdir(parents=True, exist_ok=True)
         self.logbook = Logbook(self.config.logbook_path, max_batch=self.config.logbook_max_batch)
         self._recover()
@@ -548,6 +553,8 @@ class Daemon:
             raise CaptureError(
                 f"disk full: {free / 1e6:.1f} MB free in {self.data_dir} (min_free_mb {self.settings.min_free_mb:g})"
             )
+        if self.downloader is not None and not self.downloader.clear_disk_full():
+            raise CaptureError(f"{self.downloader.disk_full}; free some space in {self.data_dir} first")
         self._sync_clock()
         db = self.logbook.reader()
         try:
@@ -901,7 +908,9 @@ class Daemon:
                 t_mono = time.monotonic()
                 t_wall = wall_now()
                 cap = cam.capture(timeout)
+                t_captured = time.monotonic()
                 readings = self._readings(cam)
+                t_read = time.monotonic()
         except DeviceDisconnected as err:
             self.link.lost(err)
             with self._track:
@@ -938,7 +947,9 @@ class Daemon:
             msg = f"logbook disk full: {err}" if is_disk_full(err) else f"logbook write failed: {err}"
             self._fail(msg)
             return
-        self.latencies.append(time.monotonic() - t_mono)
+        done = time.monotonic()
+        self.latencies.append(done - t_mono)
+        self.phases.append((t_captured - t_mono, t_read - t_captured, done - t_read))
         if self.downloader is not None and self.settings.download == "during":
             self.downloader.wake()
 

@@ -122,6 +122,7 @@ class Downloader:
         self._attempts: dict[int, int] = {}
         self._paused = False
         self._disk_full: str | None = None
+        self._full_free = 0
         self._cond = threading.Condition()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -164,10 +165,15 @@ class Downloader:
     def disk_full(self) -> str | None:
         return self._disk_full
 
-    def clear_disk_full(self) -> None:
-        """After space was freed: try again."""
+    def clear_disk_full(self, min_gain_bytes: int = 1 << 20) -> bool:
+        """Try again if at least ``min_gain_bytes`` were freed since the disk filled; True if cleared."""
+        if self._disk_full is None:
+            return True
+        if free_bytes(self.data_dir) < self._full_free + min_gain_bytes:
+            return False
         self._disk_full = None
         self.wake()
+        return True
 
     def wait_idle(self, timeout: float | None = None) -> bool:
         """Until nothing downloadable is pending (given-up files excepted)."""
@@ -230,8 +236,8 @@ class Downloader:
             free = free_bytes(self.data_dir)
             if free - need < self.min_free_bytes:
                 self._full(
-                    f"disk full: {free / 1e6:.1f} MB free in {self.data_dir}, {img.name} needs "
-                    f"{need / 1e6:.1f} MB and {self.min_free_bytes / 1e6:.0f} MB must stay free"
+                    f"disk full: {free / 1e6:.2f} MB free in {self.data_dir}, {img.name} needs "
+                    f"{need / 1e6:.2f} MB and {self.min_free_bytes / 1e6:.2f} MB must stay free"
                 )
                 return
             result = self._fetch(img, dest, part)
@@ -356,6 +362,7 @@ class Downloader:
     def _full(self, message: str) -> None:
         if self._disk_full is None:
             self._disk_full = message
+            self._full_free = free_bytes(self.data_dir)
             logger.error("%s", message)
             if self.on_disk_full is not None:
                 self.on_disk_full(message)

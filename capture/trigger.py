@@ -246,8 +246,11 @@ class TriggerPolicy:
             if self._last is not None and self._v < self.standstill_mps:
                 self.counts.standstill_polls += 1
                 return None  # at rest when the fix went: nothing suggests it moved
-            if self._t_fired is None or now - self._t_fired >= self.fallback_interval() - _EPS:
+            if self._t_fired is None:
                 return Trigger(now, "time", self.distance_at(now))
+            due = self._t_fired + self.fallback_interval()
+            if now >= due - _EPS:
+                return Trigger(min(due, now), "time", self.distance_at(now))
             return None
         if self._v < self.standstill_mps:
             self.counts.standstill_polls += 1
@@ -256,5 +259,13 @@ class TriggerPolicy:
         if self._s_next is None:
             return Trigger(now, "distance", s)  # first capture as soon as the vehicle moves
         if s >= self._s_next - _EPS:
-            return Trigger(now, "distance", s)
+            return Trigger(self._crossing(now), "distance", s)
         return None
+
+    def _crossing(self, now: float) -> float:
+        """When the track reached the next trigger position (the due time; ``now`` minus it is lateness)."""
+        last = self._last
+        if last is None or self._s_next is None or self._v <= 0:
+            return now
+        t = last.mono + (self._s_next - self._s) / self._v
+        return min(max(t, last.mono if self._s_next >= self._s else t), now)

@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import contextlib
 import datetime as dt
 import hashlib
 import json
 import os
 import sqlite3
+import subprocess
 import time
 from pathlib import Path
 
@@ -15,7 +17,7 @@ import pytest
 from capture.control import ControlClient, ControlError
 from capture.daemon import TRANSITIONS, CaptureError, State, StateMachine, TransitionError, band_of, fix_at
 from device.gnss import Fix
-from tests.hil_mocks.capture_rig import Row, percentile, rig, wait_until
+from tests.hil_mocks.capture_rig import Row, rig, wait_until
 
 
 # -- pure parts ------------------------------------------------------------------------------------------
@@ -198,3 +200,101 @@ def test_garbage_on_the_gnss_line_and_a_lost_fix(tmp_path: Path) -> None:
     with sqlite3.connect(tmp_path / "logbook.sqlite") as db:
         stats = dict(db.execute("SELECT kind, count FROM gnss_stats").fetchall())
     assert stats["garbage"] == counts["garbage"] and stats["fixes"] > 100
+
+
+def test_interrupted_downloads_resume_in_the_next_daemon(tmp_path: Path) -> None:
+    row = Row(length_m=8)
+    # a slow USB (1 MB/s): files pile up on the camera while the row is driven
+    with rig(row, tmp=tmp_path, camera={"usb_mb_per_s": 1.0}) as a:
+        a.daemon.start_recording("9")
+        a.drive()
+        a.daemon.stop_recording()
+        assert a.daemon.sm.state == State.FINISHING
+        a.vs.unplug(after_in_bytes=40_000)  # mid-file: the driver keeps whole chunks in the .part
+        wait_until(lambda: not a.daemon.link.connected, 10, "the unplug to strike")
+        first = a.images()
+        committed = a.captures()
+    # daemon A is gone (a shutdown while finishing: the acquisition is interrupted, resumable)
+    parts = sorted((tmp_path / "data").rglob("*.part"))
+    assert parts and all(p.stat().st_size % (16 * 1024) == 0 and p.stat().st_size > 0 for p in parts)
+    pending = [im for im in first if not im["downloaded"]]
+    assert pending
+    a.vs.replug()
+    with rig(row, tmp=tmp_path, reuse=a) as b:
+        db = b.db()
+        acq = db.execute("SELECT * FROM acquisitions").fetchone()
+        db.close()
+        assert acq["state"] == "interrupted" and "resumable" in acq["state_message"]
+        wait_until(lambda: all(im["downloaded"] for im in b.images()), 60, "the pending files")
+        assert b.daemon.downloader.stats.resumed >= 1
+        images = b.images()
+        _check_files(b, images)
+        assert [dict(c) for c in b.captures()] == [dict(c) for c in committed]  # untouched by the restart
+        assert not list((tmp_path / "data").rglob("*.part"))
+        # resume the row itself: same acquisition, capture numbers go on
+        reply = b.daemon.start_recording(resume=True)
+        assert reply["acquisition"]["id"] == acq["id"] and reply["acquisition"]["resumed"]
+        b.drive(until_m=3)
+        b.finish()
+        caps = b.captures()
+        assert [c["seq"] for c in caps] == list(range(len(caps))) and len(caps) > len(committed)
+        db = b.db()
+        final = db.execute("SELECT state FROM acquisitions").fetchone()
+        db.close()
+        assert final["state"] == "closed"
+        _check_files(b, b.images())
+
+
+@contextlib.contextmanager
+def small_disk(path: Path, size: str):
+    """A tmpfs of ``size`` at ``path`` (root only); skips with the reason where mounting is refused."""
+    path.mkdir(parents=True, exist_ok=True)
+    res = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(path)],
+                         capture_output=True, text=True)  # fmt: skip
+    if res.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs ({res.stderr.strip() or res.returncode}): disk-full needs root")
+    try:
+        yield path
+    finally:
+        subprocess.run(["umount", "-l", str(path)], check=False)
+
+
+def _integrity(tmp: Path) -> str:
+    with contextlib.closing(sqlite3.connect(tmp / "logbook.sqlite")) as db:
+        return db.execute("PRAGMA integrity_check").fetchone()[0]
+
+
+@pytest.mark.parametrize("min_free_mb", [0.5, 0.0], ids=["free-space-guard", "ENOSPC"])
+def test_disk_full_stops_recording_cleanly(tmp_path: Path, min_free_mb: float,
+                                          monkeypatch: pytest.MonkeyPatch) -> None:  # fmt: skip
+    row = Row(length_m=40)
+    if not min_free_mb:
+        # the downloader's space check blind (as with another writer filling the disk between its check and
+        # the write): the write itself hits ENOSPC on the real tmpfs
+        import capture.downloader
+
+        monkeypatch.setattr(capture.downloader, "free_bytes", lambda path: 1 << 40)
+    with small_disk(tmp_path / "data", "2m"), rig(row, tmp=tmp_path, min_free_mb=min_free_mb) as r:
+        r.daemon.start_recording("11")
+        r.feed.go()
+        assert r.daemon.sm.wait_for({State.ERROR}, 60), r.daemon.status_line()
+        st = r.daemon.status()
+        assert st["state"] == "error" and "disk full" in st["message"] and "disk full" in st["status"]
+        at_error = r.captures()
+        images = r.images()
+        r.drive()  # the row goes on: nothing more is recorded
+        key = ("id", "seq", "trigger_mono", "transaction_id")
+        assert [tuple(c[k] for k in key) for c in r.captures()] == [tuple(c[k] for k in key) for c in at_error]
+        db = r.db()
+        acq = db.execute("SELECT * FROM acquisitions").fetchone()
+        db.close()
+        assert acq["state"] == "error" and "disk full" in acq["state_message"]
+        assert r.events("disk", "full") and r.events("capture", "state")[-1]["message"].startswith("recording -> error")
+        done = [im for im in images if im["downloaded"]]
+        assert len(done) >= 20
+        _check_files(r, done)  # what was committed is intact
+        assert not [p for p in (tmp_path / "data").rglob("*") if p.is_file() and not p.name.endswith(".part")
+                    and p.relative_to(tmp_path / "data").as_posix() not in {im["path"] for im in done}]
+        with pytest.raises(CaptureError, match="disk full"):  # a new start is refused while it stays full
+            r.daemon.start_recording("12")
+    assert _integrity(tmp_path) == "ok"

@@ -48,6 +48,24 @@ def small_source(seq: int, when: dt.datetime) -> dict[str, bytes]:
     return out
 
 
+def sized_source(rgb_bytes: int, band_bytes: int) -> Callable[[int, dt.datetime], dict[str, bytes]]:
+    """Like :func:`small_source` with chosen sizes (a real Sequoia: RGB ~6 MB, bands ~2.4 MB); each file is
+    the band's body behind its own 8-byte head, so building a capture costs one copy, not a generation."""
+    bodies = {}
+    for i, band in enumerate(BANDS):
+        size = rgb_bytes if band == "RGB" else band_bytes
+        pattern = bytes((i * 7 + k) % 251 for k in range(251))
+        bodies[band] = (pattern * (size // 251 + 1))[: max(size - 8, 0)]
+
+    def source(seq: int, when: dt.datetime) -> dict[str, bytes]:
+        return {
+            band: (b"\xff\xd8\xff\xe0" if band == "RGB" else b"II*\x00") + seq.to_bytes(4, "little") + body
+            for band, body in bodies.items()
+        }
+
+    return source
+
+
 @dataclass
 class Row:
     """A straight row driven at a speed varying between ``v_min`` and ``v_max`` (unscaled m/s), braking
@@ -321,6 +339,7 @@ class Rig:
     daemon: Any
     tmp: Path
     row: Row
+    camera_id: str
 
     def db(self) -> sqlite3.Connection:
         conn = sqlite3.connect(f"file:{self.tmp / 'logbook.sqlite'}?mode=ro", uri=True, timeout=30)
@@ -359,23 +378,28 @@ class Rig:
 
 @contextlib.contextmanager
 def rig(row: Row | None = None, *, camera: dict[str, Any] | None = None, errors: ErrorModel | None = None,
-        tmp: Path | None = None, open_camera: Any = None, **capture: Any) -> Iterator[Rig]:  # fmt: skip
-    """A virtual Sequoia (``camera`` kwargs), a receiver on a pty driving ``row``, and a started daemon."""
+        tmp: Path | None = None, open_camera: Any = None, reuse: Rig | None = None,
+        **capture: Any) -> Iterator[Rig]:  # fmt: skip
+    """A virtual Sequoia (``camera`` kwargs; or the camera of ``reuse``, an earlier rig: a camera that
+    outlives a daemon), a receiver on a pty driving ``row``, and a started daemon."""
     from capture.daemon import Daemon
     from sim.sequoia import VirtualSequoia
 
     row = row or Row()
     own = tmp is None
     base = Path(tempfile.mkdtemp(prefix="vmrig")) if tmp is None else tmp
-    name = f"rig-{uuid.uuid4().hex[:8]}"
-    vs = VirtualSequoia(**{"image_source": small_source, "name": name, **(camera or {})})
+    if reuse is not None:
+        vs, name = reuse.vs, reuse.camera_id
+    else:
+        name = f"rig-{uuid.uuid4().hex[:8]}"
+        vs = VirtualSequoia(**{"image_source": small_source, "name": name, **(camera or {})})
     feed = NmeaFeeder(row, errors=errors).start()
     daemon = None
     try:
         cfg = config_for(base, feed.port, f"sim://sequoia?id={name}", scale=row.scale, **capture)
         daemon = Daemon(cfg, open_camera=open_camera).start()
         wait_until(lambda: daemon.gnss_now() is not None, 10, "a first fix")
-        yield Rig(vs, feed, daemon, base, row)
+        yield Rig(vs, feed, daemon, base, row, name)
     finally:
         if daemon is not None:
             daemon.close()
