@@ -50,7 +50,8 @@ class TrainConfig:
     seed: int = 0
     min_instance_px: int = 40  # at the working resolution
     sigma_px: float = 5.0  # centre heatmap Gaussian, working pixels
-    val_every_s: float = 180.0
+    val_every_s: float = 300.0
+    init: str | None = None  # a .pt state dict of an earlier run (same base) to continue from
 
 
 # -- data ---------------------------------------------------------------------------------------------
@@ -351,6 +352,12 @@ def train(
     log(f"{len(train_set.images)} training images, {len(val_set.images) if val_set else 0} validation images "
         f"at {size[0]}x{size[1]}, loaded in {time.monotonic() - t_load:.0f} s")  # fmt: skip
     net = build_net(cfg.base)
+    if cfg.init:
+        try:
+            net.load_state_dict(torch.load(cfg.init, map_location="cpu", weights_only=True))
+        except (OSError, RuntimeError) as err:
+            raise TrainError(f"cannot continue from {cfg.init}: {err}") from err
+        log(f"continuing from {cfg.init}")
     n_params = sum(p.numel() for p in net.parameters())
     opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     budget = cfg.minutes * 60.0
@@ -425,6 +432,7 @@ def train(
     contract = _contract(cfg, threshold, center_threshold, description)
     out = Path(out)
     export_onnx(net, out, contract, sample=pick.images[: min(4, len(pick.images))])
+    torch.save(net.state_dict(), out.with_suffix(".pt"))  # to continue training (--init)
     return {
         "model": str(out),
         "bytes": out.stat().st_size,

@@ -44,19 +44,22 @@ def parse_seeds(text: str) -> list[int]:
 
 
 def render_passes(out: Path, seeds: Iterable[int], *, width: int = 640, height: int = 480, spacing_m: float = 0.7,
-                  kind: str = "reference", log: Log | None = None) -> Iterator[Path]:  # fmt: skip
-    """One ``sim.acquire`` pass per seed (middle row of a fresh 3-row world) under ``out/seed_<n>``."""
+                  kinds: Iterable[str] = ("reference",), length_m: float = 30.0,
+                  log: Log | None = None) -> Iterator[Path]:  # fmt: skip
+    """``sim.acquire`` passes along the middle row of a fresh 3-row world per seed, one per kind
+    (``reference``: leaf-on 0.55, morning; ``target``: the world mutated, leaf-on 0.9, midday, clouds),
+    under ``out/seed_<n>_<kind>``."""
     from sim.acquire import render_pass
-
     from sim.world import WorldParams, generate_world
 
     for seed in seeds:
-        world = generate_world(WorldParams(seed=seed, rows=3, length_m=30.0))
-        folder = out / f"seed_{seed}"
-        if log:
-            log(f"rendering pass of seed {seed} into {folder}")
-        yield render_pass(world, world.rows[len(world.rows) // 2].name, kind, seed, folder, width=width,
-                          height=height, spacing_m=spacing_m)  # fmt: skip
+        world = generate_world(WorldParams(seed=seed, rows=3, length_m=length_m))
+        for kind in kinds:
+            folder = out / f"seed_{seed}_{kind}"
+            if log:
+                log(f"rendering the {kind} pass of seed {seed} into {folder}")
+            yield render_pass(world, world.rows[len(world.rows) // 2].name, kind, seed, folder, width=width,
+                              height=height, spacing_m=spacing_m)  # fmt: skip
 
 
 def _look_at_row(center: np.ndarray, forward: np.ndarray, pitch_deg: float, roll_deg: float) -> np.ndarray:

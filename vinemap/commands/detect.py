@@ -122,25 +122,39 @@ def eval_cmd(model: Path | None, data: tuple[Path, ...], image_root: Path | None
 @click.option("--minutes", type=float, default=15.0, show_default=True, help="Training time budget.")
 @click.option("--epochs", type=int, default=None, help="Stop after this many epochs (default: by time only).")
 @click.option("--batch", type=int, default=8, show_default=True)
+@click.option(
+    "--crop",
+    default="256x192",
+    show_default=True,
+    help="Training crop WxH of the working-size images, or 'none'.",
+)
+@click.option(
+    "--val-every", type=float, default=300.0, show_default=True, help="Seconds between validation reports."
+)
 @click.option("--lr", type=float, default=3e-3, show_default=True)
 @click.option("--width", "base", type=int, default=16, show_default=True, help="Channels of the first level.")
 @click.option("--threads", type=int, default=None, help="torch threads (default: all cores).")
 @click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--init", "init", type=click.Path(exists=True, dir_okay=False), default=None,
+              help="Continue from the .pt weights an earlier run wrote beside its ONNX file.")  # fmt: skip
 @click.option("--image-root", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="Folder of a COCO file's images.")  # fmt: skip
 def train_cmd(data: tuple[Path, ...], out: Path, val: tuple[Path, ...], size: str, minutes: float,
-              epochs: int | None, batch: int, lr: float, base: int, threads: int | None, seed: int,
-              image_root: Path | None) -> None:  # fmt: skip
+              epochs: int | None, batch: int, crop: str, val_every: float, lr: float, base: int,
+              threads: int | None, seed: int, init: str | None, image_root: Path | None) -> None:  # fmt: skip
     """Train a small U-Net on labelled DATA (synthetic pass folders or COCO JSON) and export it to
     ONNX. Needs the [train] extra (pip install torch==2.13.0)."""
     from processing.train_detect import TrainConfig, TrainError, train
 
     try:
         w, h = (int(v) for v in size.lower().split("x"))
+        crop_wh = None if crop.lower() == "none" else tuple(int(v) for v in crop.lower().split("x"))
+        if crop_wh is not None and len(crop_wh) != 2:
+            raise ValueError
     except ValueError as err:
-        raise click.BadParameter("expected WxH, e.g. 320x240", param_hint="--size") from err
+        raise click.BadParameter("expected WxH, e.g. 320x240") from err
     cfg = TrainConfig(width=w, height=h, minutes=minutes, epochs=epochs, batch=batch, lr=lr, base=base,
-                      threads=threads, seed=seed)  # fmt: skip
+                      threads=threads, seed=seed, crop=crop_wh, val_every_s=val_every, init=init)  # type: ignore[arg-type]  # fmt: skip
     try:
         result = train(list(data), out, cfg, val=list(val), image_root=image_root, log=click.echo)
     except TrainError as err:
@@ -157,8 +171,13 @@ def train_cmd(data: tuple[Path, ...], out: Path, val: tuple[Path, ...], size: st
 @click.option(
     "--spacing", type=float, default=0.7, show_default=True, help="Metres between captures (passes)."
 )
-@click.option("--kind", default="reference", show_default=True, help="Pass kind (sim.acquire).")
-def synth_cmd(out: Path, seeds: str, size: str, varied: int, spacing: float, kind: str) -> None:
+@click.option("--kind", "kinds", multiple=True, default=["reference"], show_default=True,
+              help="Pass kind (sim.acquire): reference or target; repeatable.")  # fmt: skip
+@click.option(
+    "--length", type=float, default=30.0, show_default=True, help="Row length of the worlds (passes)."
+)
+def synth_cmd(out: Path, seeds: str, size: str, varied: int, spacing: float, kinds: tuple[str, ...],
+              length: float) -> None:  # fmt: skip
     """Render labelled synthetic-vineyard images (images/, masks/, ids/), one folder per seed under OUT:
     sim.acquire passes (evaluation) or randomised frames (--varied N, training)."""
     from vinemap.detect_data import parse_seeds, render_passes, render_varied
@@ -174,7 +193,7 @@ def synth_cmd(out: Path, seeds: str, size: str, varied: int, spacing: float, kin
                 str(render_varied(out / f"seed_{seed}", seed, varied, width=w, height=h, log=click.echo))
             )
         return
-    for path in render_passes(
-        out, seed_list, width=w, height=h, spacing_m=spacing, kind=kind, log=click.echo
-    ):
+    passes = render_passes(out, seed_list, width=w, height=h, spacing_m=spacing, kinds=kinds, length_m=length,
+                           log=click.echo)  # fmt: skip
+    for path in passes:
         click.echo(str(path))
