@@ -4,7 +4,8 @@ A real uvicorn server (its own process, 127.0.0.1) over a filled logbook; the ca
 socket is served from this process by the recording stand-in (idle), so /status makes its real socket
 round trip. The client is httpx with keep-alive: one connection in turn, then ``--concurrency``
 connections from threads. Each measurement is bounded by ``--requests`` and ``--seconds``. On a 2-core
-machine the client competes with the server for the CPUs, so figures are a floor.
+machine the client competes with the server for the CPUs, so requests/s are a floor; ``*_server_cpu_ms``
+(the server process's CPU time per request) depends much less on what else the machine runs.
 
     .venv/bin/python bench/api.py [--stocks 200] [--requests 2000] [--seconds 8] [--concurrency 4]
 """
@@ -72,21 +73,27 @@ def wait_ready(url: str, proc: subprocess.Popen[bytes], timeout: float = 60) -> 
     raise RuntimeError("server did not become ready")
 
 
-def sequential(url: str, path: str, *, requests: int, seconds: float) -> dict[str, Any]:
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU time of a process (Linux /proc), to tell server cost apart from machine load."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def sequential(url: str, path: str, *, requests: int, seconds: float, pid: int) -> dict[str, Any]:
     headers = {"Authorization": f"Bearer {SECRET}"}
     latencies: list[float] = []
     size = 0
     with httpx.Client(base_url=url, headers=headers, timeout=30) as client:
         for _ in range(20):  # warm up: connection, caches, first-use imports
             client.get(path).raise_for_status()
-        t0 = time.perf_counter()
+        t0, cpu0 = time.perf_counter(), cpu_seconds(pid)
         while len(latencies) < requests and time.perf_counter() - t0 < seconds:
             t = time.perf_counter()
             r = client.get(path)
             latencies.append(time.perf_counter() - t)
             r.raise_for_status()
             size = len(r.content)
-        wall = time.perf_counter() - t0
+        wall, cpu = time.perf_counter() - t0, cpu_seconds(pid) - cpu0
     latencies.sort()
     return {
         "rps": round(len(latencies) / wall, 1),
@@ -94,6 +101,7 @@ def sequential(url: str, path: str, *, requests: int, seconds: float) -> dict[st
         "p50_ms": round(1000 * statistics.median(latencies), 2),
         "p99_ms": round(1000 * latencies[min(len(latencies) - 1, int(0.99 * len(latencies)))], 2),
         "bytes": size,
+        "server_cpu_ms": round(1000 * cpu / len(latencies), 2),
     }
 
 
@@ -143,8 +151,9 @@ def main() -> None:
                 try:
                     wait_ready(url, proc)
                     geojson = f"/api/v1/rows/{filled.row}/stocks"
-                    status = sequential(url, "/api/v1/status", requests=args.requests, seconds=args.seconds)
-                    stocks = sequential(url, geojson, requests=args.requests, seconds=args.seconds)
+                    limits = {"requests": args.requests, "seconds": args.seconds, "pid": proc.pid}
+                    status = sequential(url, "/api/v1/status", **limits)
+                    stocks = sequential(url, geojson, **limits)
                     status_c = concurrent(url, "/api/v1/status", threads=args.concurrency,
                                           requests=args.requests, seconds=args.seconds)  # fmt: skip
                     stocks_c = concurrent(url, geojson, threads=args.concurrency,
@@ -162,10 +171,12 @@ def main() -> None:
                 "status_rps": status["rps"],
                 "status_p50_ms": status["p50_ms"],
                 "status_p99_ms": status["p99_ms"],
+                "status_server_cpu_ms": status["server_cpu_ms"],
                 f"status_rps_{args.concurrency}conn": status_c,
                 "stocks_geojson_rps": stocks["rps"],
                 "stocks_geojson_p50_ms": stocks["p50_ms"],
                 "stocks_geojson_p99_ms": stocks["p99_ms"],
+                "stocks_geojson_server_cpu_ms": stocks["server_cpu_ms"],
                 f"stocks_geojson_rps_{args.concurrency}conn": stocks_c,
                 "stocks_geojson_features": n_features,
                 "stocks_geojson_bytes": stocks["bytes"],

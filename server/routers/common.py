@@ -8,6 +8,8 @@ from functools import lru_cache
 from typing import Annotated, Any
 
 from fastapi import Path, Query
+from fastapi.responses import Response
+from pydantic import BaseModel
 
 from server.errors import ApiError
 from server.models import Point, StockFeature, StockProperties
@@ -46,6 +48,18 @@ def now_text() -> str:
 def natural_key(name: str) -> list[Any]:
     """Row "2" before "10"; names mixing words and numbers order by each part."""
     return [(0, int(p), "") if p.isdigit() else (1, 0, p) for p in re.split(r"(\d+)", name) if p]
+
+
+def model_response(
+    model: BaseModel, *, media_type: str = "application/json", headers: dict[str, str] | None = None
+) -> Response:
+    """A model already validated, serialised straight to JSON bytes by pydantic-core.
+
+    FastAPI would validate the returned model again and encode it through ``json.dumps``: for a
+    200-stock GeoJSON that is ~5 ms of a ~10 ms request. The route keeps its ``response_model`` for the
+    schema (and schemathesis checks the bytes against it).
+    """
+    return Response(model.model_dump_json(), media_type=media_type, headers=headers)
 
 
 def not_found(what: str, key: object) -> ApiError:

@@ -14,7 +14,7 @@ from server.auth import CanRead
 from server.context import Reader
 from server.errors import ERROR_RESPONSES
 from server.models import Capture, StockCollection
-from server.routers.common import MAX_ID, not_found
+from server.routers.common import MAX_ID, model_response, not_found
 from server.routers.rows import collection
 
 router = APIRouter(prefix="/exports", tags=["exports"], responses=ERROR_RESPONSES)
@@ -42,7 +42,9 @@ class GeoJSONResponse(JSONResponse):
 def stocks_geojson(_: CanRead, conn: Reader, row: ExportRow = None, acquisition_id: ExportAcq = None) -> Any:
     _check(conn, acquisition_id)
     body = collection(conn, row=row, acquisition_id=acquisition_id)
-    return GeoJSONResponse(body.model_dump(mode="json"), headers=_attachment(_name("stocks", row, "geojson")))
+    return model_response(
+        body, media_type=GeoJSONResponse.media_type, headers=_attachment(_name("stocks", row, "geojson"))
+    )
 
 
 STOCK_COLUMNS = [

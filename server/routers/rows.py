@@ -5,13 +5,22 @@ from __future__ import annotations
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Query
+from fastapi.responses import Response
 
 from logbook import api_queries as q
 from server.auth import CanRead
 from server.context import Reader
 from server.errors import ERROR_RESPONSES
 from server.models import LineString, RowCollection, RowFeature, RowProperties, StockCollection
-from server.routers.common import MAX_ID, RowName, natural_key, not_found, stock_feature, unmatched_feature
+from server.routers.common import (
+    MAX_ID,
+    RowName,
+    model_response,
+    natural_key,
+    not_found,
+    stock_feature,
+    unmatched_feature,
+)
 
 router = APIRouter(prefix="/rows", tags=["rows"], responses=ERROR_RESPONSES)
 
@@ -41,10 +50,10 @@ def row_stocks(
         int | None,
         Query(ge=1, le=MAX_ID, description="Show this acquisition's observations, and its unmatched stocks."),
     ] = None,
-) -> StockCollection:
+) -> Response:
     if q.get_row(conn, row) is None:
         raise not_found("row", row)
-    return collection(conn, row=row, acquisition_id=acquisition_id)
+    return model_response(collection(conn, row=row, acquisition_id=acquisition_id))
 
 
 def collection(conn: Any, *, row: str | None, acquisition_id: int | None) -> StockCollection:

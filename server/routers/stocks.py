@@ -5,13 +5,14 @@ from __future__ import annotations
 from typing import Annotated
 
 from fastapi import APIRouter, Query
+from fastapi.responses import Response
 
 from logbook import api_queries as q
 from server.auth import CanRead
 from server.context import Reader
 from server.errors import ERROR_RESPONSES
 from server.models import StockCollection, StockFeature, StockHistory, StockObservation
-from server.routers.common import MAX_ID, Limit, Offset, id_path, not_found, stock_feature
+from server.routers.common import MAX_ID, Limit, Offset, id_path, model_response, not_found, stock_feature
 
 router = APIRouter(prefix="/stocks", tags=["stocks"], responses=ERROR_RESPONSES)
 
@@ -27,13 +28,12 @@ def list_stocks(
     ] = None,
     limit: Limit = 1000,
     offset: Offset = 0,
-) -> StockCollection:
+) -> Response:
     records, total = q.list_stocks(
         conn, row=row, status=status, acquisition_id=acquisition_id, limit=limit, offset=offset
     )
-    return StockCollection(
-        type="FeatureCollection", features=[stock_feature(r) for r in records], total=total
-    )
+    features = [stock_feature(r) for r in records]
+    return model_response(StockCollection(type="FeatureCollection", features=features, total=total))
 
 
 @router.get("/{stock_id}", response_model=StockFeature, summary="One stock (GeoJSON Feature)")

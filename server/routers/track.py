@@ -5,13 +5,14 @@ from __future__ import annotations
 from typing import Annotated, Literal
 
 from fastapi import APIRouter, Query
+from fastapi.responses import Response
 
 from logbook import api_queries as q
 from server.auth import CanRead
 from server.context import Reader
 from server.errors import ERROR_RESPONSES
 from server.models import LineString, TrackFeature, TrackProperties
-from server.routers.common import id_path, not_found
+from server.routers.common import id_path, model_response, not_found
 
 router = APIRouter(prefix="/track", tags=["track"], responses=ERROR_RESPONSES)
 
@@ -28,7 +29,7 @@ def get_track(
     max_points: Annotated[
         int, Query(ge=2, le=100_000, description="Thin evenly to at most this many.")
     ] = 5000,
-) -> TrackFeature:
+) -> Response:
     if q.get_acquisition(conn, acquisition_id) is None:
         raise not_found("acquisition", acquisition_id)
     used: Literal["fixes", "captures"] = "captures" if source == "captures" else "fixes"
@@ -54,7 +55,7 @@ def get_track(
         quality_max=max(qualities) if qualities else None,
     )
     geometry = LineString(type="LineString", coordinates=coords) if len(coords) >= 2 else None
-    return TrackFeature(type="Feature", geometry=geometry, properties=props)
+    return model_response(TrackFeature(type="Feature", geometry=geometry, properties=props))
 
 
 def _thin(points: list[dict], limit: int) -> list[dict]:
