@@ -29,6 +29,9 @@ STAGES: dict[str, float] = {
 }
 # a stage whose module is not processing.<stage>
 MODULES = {"register": "processing.register_row"}
+# stages run again even when done: their input includes the row's reference map, which may have been
+# published since (the stage skips by itself when its output was made against the same reference)
+ALWAYS_RUN = {"register"}
 
 
 @dataclass
@@ -72,7 +75,7 @@ def run_pipeline(
                 on_progress(_name, _b + _s * fraction, message)
 
         previous = (done or {}).get(name)
-        if previous and Path(previous).exists():
+        if previous and Path(previous).exists() and name not in ALWAYS_RUN:
             runs.append(StageRun(name, Path(previous), 0.0, skipped=True))
             logger.info("stage %s already done: %s", name, previous)
         else:

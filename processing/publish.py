@@ -93,8 +93,7 @@ def _write(conn: sqlite3.Connection, plan: Plan, result: dict, reflectance: dict
 
 
 def _status(t: dict) -> str:
-    status = t.get("status") or ("matched" if t.get("match") is not None else "new")
-    return "matched" if status == "reference" else status
+    return t.get("status") or ("matched" if t.get("match") is not None else "new")
 
 
 def _registered(t: dict) -> tuple[float, float, float]:
@@ -148,11 +147,14 @@ def _target_stocks(conn: sqlite3.Connection, plan: Plan, targets: list[dict], cr
         "SELECT id, x, y FROM stocks WHERE row=? AND created_acquisition_id<>?", (plan.row, plan.reference_acquisition_id)
     ).fetchall()
     for t in targets:
+        status = _status(t)
+        if status == "fragment":
+            continue  # a piece of a stock observed whole elsewhere: no identity of its own
         if t.get("match") is not None and t["match"] in by_ordinal:
             ids[t["id"]] = by_ordinal[t["match"]]
             continue
-        if _status(t) not in ("new", "unmatched"):
-            continue  # fragments and merged pairs get no identity of their own
+        if status != "new":
+            continue
         x, y, z = _registered(t)
         near = [r[0] for r in later if (r[1] - x) ** 2 + (r[2] - y) ** 2 < NEW_STOCK_RADIUS_M**2]
         if near:

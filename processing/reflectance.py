@@ -68,7 +68,7 @@ def run(ctx: StageContext) -> Path:
                 continue
             try:
                 pixels, meta = read_band(images / name)
-                values = radiance(pixels, meta) / irradiance(meta)
+                values = np.pi * radiance(pixels, meta) / irradiance(meta)
             except MetadataError as err:
                 skipped += 1
                 logger.debug("%s: %s", name, err)

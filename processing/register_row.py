@@ -25,9 +25,9 @@ IDENTITY = np.eye(4).tolist()
 
 def run(ctx: StageContext) -> Path:
     out = ctx.stage_dir("register") / "result.json"
-    if out.is_file():
-        return out
     plan = Plan.load(ctx.acq_dir)
+    if out.is_file() and json.loads(out.read_text()).get("reference_stocks") == plan.reference_stocks:
+        return out  # done against the same reference (a row's first reference arriving later re-runs it)
     stocks_ply = ctx.stage_dir("stocks") / "stocks.ply"
     if not stocks_ply.is_file():
         raise MissingInput(f"no stocks for this acquisition: {stocks_ply}")

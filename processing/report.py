@@ -61,7 +61,8 @@ def write(out: Path, plan: Plan, ctx: StageContext, observations: list[dict[str,
     fig, ax = plt.subplots(figsize=(9, 3))
     with_ndvi = [o for o in observations if o["ndvi"] is not None and o["stock_id"] is not None]
     if with_ndvi:
-        ax.bar([str(o["stock_id"]) for o in with_ndvi], [o["ndvi"] for o in with_ndvi], color="tab:green")
+        ax.bar(range(len(with_ndvi)), [o["ndvi"] for o in with_ndvi], color="tab:green")
+        ax.set_xticks(range(len(with_ndvi)), [str(o["stock_id"]) for o in with_ndvi])
         ax.set_ylim(min(0.0, min(o["ndvi"] for o in with_ndvi)), 1.0)
     ax.set_xlabel("stock id (along the row)")
     ax.set_ylabel("NDVI")

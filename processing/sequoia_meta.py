@@ -6,7 +6,8 @@ radiometry built on them (Parrot application note SEQ-AN-01; facts in shared/doc
 - Sunshine irradiance of the band: ``IrradianceList`` records (CH0 count, gain index, integration ms);
   the sensor is linear with no black level, ``count ~ gain(index) * integration * irradiance``; relative
   gains come from ``IrradianceCalibrationMeasurement`` rows ``(gain index, integration ms, CH0, CH1)``.
-- Reflectance is proportional to radiance / irradiance of the same band.
+- Reflectance = pi * radiance / irradiance of the same band (absolute where the irradiance calibration
+  rows are present, proportional otherwise).
 """
 
 from __future__ import annotations
@@ -41,7 +42,7 @@ class BandMeta:
         text = self.tags.get(name)
         if text is None:
             return []
-        return [float(v) for v in re.split(r"[,\s]+", text.strip()) if v]
+        return [float(v) for v in re.split(r"[,;\s]+", text.strip()) if v]
 
 
 def read_xmp_tags(path: Path) -> dict[str, str]:
@@ -90,10 +91,10 @@ def read_band(path: Path) -> tuple[np.ndarray, BandMeta]:
 
 
 def vignetting(meta: BandMeta, shape: tuple[int, int]) -> np.ndarray:
-    """V(x, y) = sum c_ij (x/W)^i (y/H)^j from ``VignettingPolynomial2DName`` (``i,j`` pairs) and
+    """V(x, y) = sum c_ij (x/W)^i (y/H)^j from ``VignettingPolynomial2DName`` (``x<i>y<j>`` terms) and
     ``VignettingPolynomial2D`` (coefficients); ones where the camera wrote none."""
     h, w = shape
-    powers = meta.floats("VignettingPolynomial2DName")
+    powers = [int(p) for p in re.findall(r"\d+", meta.tags.get("VignettingPolynomial2DName", ""))]
     coeffs = meta.floats("VignettingPolynomial2D")
     if not coeffs or len(powers) != 2 * len(coeffs):
         return np.ones(shape, dtype=np.float32)
@@ -139,15 +140,13 @@ def irradiance(meta: BandMeta) -> float:
 
 
 def relative_gains(meta: BandMeta) -> dict[int, float]:
-    """Gain per gain index relative to the lowest, from IrradianceCalibrationMeasurement (a light held
-    constant while the sensor stepped through its gains); empty means all gains taken as 1."""
+    """Counts per millisecond per unit irradiance for each gain index, from IrradianceCalibrationMeasurement
+    (the sensor read under a known light, 1 W/m2/nm, at each gain); with it the irradiance comes out in
+    W/m2/nm. Empty (no calibration rows) means every gain taken as 1: relative units."""
     rows = meta.floats("IrradianceCalibrationMeasurement")
     per: dict[int, float] = {}
     for k in range(0, len(rows) - 3, 4):
         index, integration, ch0 = int(rows[k]), rows[k + 1], rows[k + 2]
         if integration > 0 and ch0 > 0:
             per[index] = ch0 / integration
-    if not per:
-        return {}
-    base = per[min(per)]
-    return {i: v / base for i, v in per.items()}
+    return per
