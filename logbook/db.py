@@ -8,6 +8,7 @@ in the field may be lost.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import queue
 import sqlite3
@@ -212,10 +213,8 @@ class Logbook:
             fut.set_result(result)
 
     def _rollback(self) -> None:
-        try:
+        with contextlib.suppress(sqlite3.Error):  # nothing to roll back after a failed BEGIN
             self._conn.execute("ROLLBACK")
-        except sqlite3.Error:
-            pass
 
 
 def _is_io_error(err: sqlite3.Error) -> bool:

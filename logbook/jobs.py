@@ -77,19 +77,24 @@ def claim_id(conn: sqlite3.Connection, job_id: int, worker: str) -> Job | None:
     return Job.from_row(row) if row else None
 
 
-def requeue_orphans(conn: sqlite3.Connection, worker: str | None = None, stale_s: float = 120.0) -> int:
-    """Jobs left 'running' by a killed worker go back to the queue (same attempt count, stages kept).
+def running(conn: sqlite3.Connection) -> list[tuple[int, str | None, str | None]]:
+    """(id, worker, heartbeat_at) of the jobs marked running."""
+    return [tuple(r) for r in conn.execute("SELECT id, worker, heartbeat_at FROM jobs WHERE state='running'")]
 
-    With ``worker``, that worker's own jobs are orphans at once (it is starting, so none can be live);
-    others' only once their heartbeat is older than ``stale_s``.
-    """
-    cur = conn.execute(
-        "UPDATE jobs SET state='queued', attempts=max(attempts-1, 0), message='resumed after interruption' "
-        "WHERE state='running' AND (worker=? OR heartbeat_at < ?)",
-        (worker, now_iso(-stale_s)),
-    )
-    conn.execute("UPDATE job_stages SET state='failed', message='interrupted' WHERE state='running'")
-    return cur.rowcount
+
+def requeue(conn: sqlite3.Connection, job_ids: list[int]) -> int:
+    """Jobs left 'running' by a worker that died go back to the queue, their finished stages kept and the
+    interrupted attempt not counted."""
+    n = 0
+    for job_id in job_ids:
+        n += conn.execute(
+            "UPDATE jobs SET state='queued', attempts=max(attempts-1, 0), message='resumed after interruption' "
+            "WHERE id=? AND state='running'",
+            (job_id,),
+        ).rowcount
+        conn.execute("UPDATE job_stages SET state='failed', message='interrupted' WHERE job_id=? AND state='running'",
+                     (job_id,))
+    return n
 
 
 def progress(conn: sqlite3.Connection, job_id: int, stage: str, fraction: float, message: str) -> None:

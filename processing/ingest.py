@@ -33,6 +33,7 @@ class Plan:
     acquisition_id: int
     uuid: str
     row: str | None
+    row_assigned_by: str  # driver, track or new
     role: str  # "reference" or "target" (as processed; may differ from the driver's choice)
     acq_dir: Path  # the prepared folder
     work_dir: Path
@@ -85,6 +86,7 @@ def prepare(conn: sqlite3.Connection, acquisition_id: int, data_dir: Path, setti
         acquisition_id=acquisition_id,
         uuid=acq["uuid"],
         row=assignment.row,
+        row_assigned_by=assignment.by,
         role="reference" if is_reference else "target",
         acq_dir=folder,
         work_dir=work,

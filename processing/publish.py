@@ -55,10 +55,9 @@ def _write(conn: sqlite3.Connection, plan: Plan, result: dict, reflectance: dict
     acq = plan.acquisition_id
     conn.execute("DELETE FROM stock_observations WHERE acquisition_id=?", (acq,))
     conn.execute(
-        "UPDATE acquisitions SET row=?, row_assigned_by=coalesce(row_assigned_by, ?), row_margin_m=?, "
-        "row_needs_confirmation=?, gnss_grade=? WHERE id=?",
-        (plan.row, "track" if plan.row_margin_m is not None else "driver", plan.row_margin_m,
-         int(plan.row_needs_confirmation), plan.gnss_grade, acq),
+        "UPDATE acquisitions SET row=?, row_assigned_by=?, row_margin_m=?, row_needs_confirmation=?, gnss_grade=? "
+        "WHERE id=?",
+        (plan.row, plan.row_assigned_by, plan.row_margin_m, int(plan.row_needs_confirmation), plan.gnss_grade, acq),
     )
     targets = result["target"]
     if plan.role == "reference":

@@ -24,6 +24,7 @@ from processing.pipeline import StageRun, run_pipeline
 from processing.settings import ProcessingSettings
 
 logger = logging.getLogger(__name__)
+STALE_S = 600.0  # a job whose worker on another host has been silent this long is taken over
 
 
 @dataclass
@@ -44,10 +45,26 @@ class Worker:
         self._last_progress = 0.0
 
     # -- the loop -------------------------------------------------------------------------------------
+    def recover(self) -> int:
+        """Requeue the jobs of workers that died: same host and their process gone, or (another host)
+        no heartbeat for ``STALE_S``."""
+        host = socket.gethostname()
+        stale = jobs.now_iso(-STALE_S)
+        orphans = []
+        for job_id, worker, heartbeat in self.book.submit(jobs.running).result():
+            name, _, pid = (worker or "").rpartition(":")
+            if name == host and pid.isdigit():
+                if not _alive(int(pid)):
+                    orphans.append(job_id)
+            elif heartbeat is None or heartbeat < stale:
+                orphans.append(job_id)
+        n = self.book.submit(lambda c: jobs.requeue(c, orphans)).result()
+        if n:
+            logger.warning("requeued %d job(s) left running by an interrupted worker", n)
+        return n
+
     def run_forever(self) -> None:
-        orphans = self.book.submit(lambda c: jobs.requeue_orphans(c, self.config.name)).result()
-        if orphans:
-            logger.warning("requeued %d job(s) left running by an interrupted worker", orphans)
+        self.recover()
         while not self.stopping.is_set():
             if not self.run_once():
                 self.stopping.wait(self.config.settings.poll_s)
@@ -110,3 +127,15 @@ class Worker:
             return  # at most two progress writes a second
         self._last_progress = now
         self.book.submit(lambda c: jobs.progress(c, job_id, stage, fraction, message))
+
+
+def _alive(pid: int) -> bool:
+    if pid == os.getpid():
+        return False  # our own name on a running job can only be left from an earlier life of this pid
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True

@@ -84,9 +84,8 @@ def test_orphans_resume_with_their_finished_stages(logbook_path) -> None:
         book.submit(lambda c: jobs.stage_started(c, job_id, "detect")).result()
         book.submit(lambda c: jobs.stage_finished(c, job_id, "detect", 1.0, "/w/detect")).result()
         book.submit(lambda c: jobs.stage_started(c, job_id, "sfm")).result()
-        # a live worker's job is left alone; the dead one's is requeued when it restarts under its name
-        assert book.submit(lambda c: jobs.requeue_orphans(c, "other", stale_s=3600)).result() == 0
-        assert book.submit(lambda c: jobs.requeue_orphans(c, "dead-worker")).result() == 1
+        assert book.submit(jobs.running).result()[0][:2] == (job_id, "dead-worker")
+        assert book.submit(lambda c: jobs.requeue(c, [job_id])).result() == 1
         job = book.submit(lambda c: jobs.claim(c, "dead-worker")).result()
         assert job is not None and job.attempts == 1
         assert book.submit(lambda c: jobs.done_stages(c, job_id)).result() == {"detect": "/w/detect"}

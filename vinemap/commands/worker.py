@@ -31,6 +31,7 @@ def run(once: bool) -> None:
     signal.signal(signal.SIGTERM, lambda *_: w.stopping.set())
     try:
         if once:
+            w.recover()
             while w.run_once():
                 pass
         else:

@@ -1,0 +1,137 @@
+"""The post-run worker on two small synthetic passes entered into a real logbook: identities, files,
+resumption after kill -9 during dense, and the Dask path giving the same rows as the in-process one."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import sqlite3
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from logbook import Logbook
+from processing.settings import ProcessingSettings
+from processing.worker import WorkerConfig
+from tests.hil_mocks.recorded import record_pass
+
+ROOT = Path(__file__).resolve().parents[1]
+SIZE = (480, 360)
+
+
+@pytest.fixture(scope="module")
+def passes(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A 6 m row rendered twice: a reference (RTK) and a later target (metric GNSS, mutated world)."""
+    from sim.acquire import PassOptions, render_pass
+    from sim.world import WorldParams, generate_world
+
+    base = tmp_path_factory.mktemp("passes")
+    world = generate_world(WorldParams(seed=5, rows=1, length_m=6.0, gap_rate=0.0, pair_rate=0.0))
+    world.save(base / "world.json")
+    opts = PassOptions(workers=2, shadows=False)
+    render_pass(base / "world.json", "1", "reference", 1, base / "ref", width=SIZE[0], height=SIZE[1], options=opts)
+    render_pass(base / "world.json", "1", "target", 2, base / "tgt", width=SIZE[0], height=SIZE[1],
+                options=PassOptions(workers=2, shadows=False, mutate=False))
+    return base
+
+
+def _setup(root: Path, passes: Path) -> WorkerConfig:
+    with Logbook(root / "logbook.sqlite") as book:
+        record_pass(book, passes / "ref", root / "data", row=None, role="reference")
+        record_pass(book, passes / "tgt", root / "data", row=None, role="target")
+    settings = ProcessingSettings(work_dir=root / "work", camera=passes / "ref" / "camera.json", poll_s=0.2)
+    return WorkerConfig(logbook=root / "logbook.sqlite", data_dir=root / "data", settings=settings, backoff_s=0.0)
+
+
+def _rows(path: Path) -> dict[str, list[tuple]]:
+    db = sqlite3.connect(path)
+    try:
+        return {
+            "stocks": db.execute("SELECT id, row, ordinal, round(x, 3), round(y, 3) FROM stocks ORDER BY id").fetchall(),
+            "observations": db.execute(
+                "SELECT acquisition_id, stock_id, target_index, status, round(residual_m, 3) FROM stock_observations "
+                "ORDER BY acquisition_id, target_index, stock_id"
+            ).fetchall(),
+            "acquisitions": db.execute("SELECT id, row, row_assigned_by, row_needs_confirmation FROM acquisitions").fetchall(),
+        }
+    finally:
+        db.close()
+
+
+def test_two_passes_keep_identities_and_publish(tmp_path: Path, passes: Path) -> None:
+    from processing.cluster import process_pending
+
+    config = _setup(tmp_path, passes)
+    states = process_pending(config)
+    assert set(states.values()) == {"done"}, states
+    rows = _rows(config.logbook)
+    ref_ids = {r[0] for r in rows["stocks"]}
+    assert len(ref_ids) >= 3  # the 6 m row holds about five stocks
+    target = [o for o in rows["observations"] if o[0] == 2]
+    matched = [o for o in target if o[3] == "matched"]
+    assert len(matched) >= len(ref_ids) - 1 and all(o[1] in ref_ids for o in matched)
+    assert max(o[4] for o in matched) < 0.10  # registered onto the reference within centimetres
+    # the first acquisition of an unnamed row opens a new row; the target is assigned to it by its track
+    assert rows["acquisitions"][0][2] == "new" and rows["acquisitions"][1][1] == rows["acquisitions"][0][1]
+    assert rows["acquisitions"][1][2] == "track"
+    uuid = sqlite3.connect(config.logbook).execute("SELECT uuid FROM acquisitions WHERE id=2").fetchone()[0]
+    publish = config.settings.work_dir / uuid / "publish"
+    geo = json.loads((publish / "stocks.geojson").read_text())
+    lon, lat = geo["features"][0]["geometry"]["coordinates"]
+    assert 6.0 < lon < 7.5 and 46.0 < lat < 47.5  # WGS84, near Yverdon
+    assert {"id", "status", "residual_m", "ndvi", "date"} <= set(geo["features"][0]["properties"])
+    assert any(f["properties"]["ndvi"] is not None for f in geo["features"])
+    assert (publish / "stocks.csv").read_text().count("\n") == len(geo["features"]) + 1
+    for name in ("report.html", "track.png", "stocks.png", "ndvi.png"):
+        assert (publish / name).stat().st_size > 1000, name
+    timings = sqlite3.connect(config.logbook).execute(
+        "SELECT stage, seconds FROM job_stages WHERE job_id=1 AND state='done'").fetchall()
+    assert {s for s, _ in timings} >= {"detect", "sfm", "georef", "dense", "stocks", "register", "reflectance"}
+
+
+def test_killed_during_dense_resumes_without_redoing(tmp_path: Path, passes: Path) -> None:
+    config = _setup(tmp_path, passes)
+    (tmp_path / "vinemap.toml").write_text(
+        f'root = "{tmp_path}"\n[processing]\ncamera = "{passes / "ref" / "camera.json"}"\npoll_s = 0.2\n'
+        f'[capture]\ndata_dir = "{config.data_dir}"\n'
+    )
+    env = {**os.environ, "VINEMAP_CONFIG": str(tmp_path / "vinemap.toml")}
+    cmd = [sys.executable, "-m", "vinemap", "worker", "run", "--once"]
+    worker = subprocess.Popen(cmd, env=env, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    db = sqlite3.connect(config.logbook, timeout=30)
+    deadline = time.monotonic() + 300
+    while db.execute("SELECT 1 FROM job_stages WHERE job_id=1 AND stage='dense' AND state='running'").fetchone() is None:
+        assert worker.poll() is None and time.monotonic() < deadline, "the worker never reached dense"
+        time.sleep(0.05)  # polling another process's progress in the logbook
+    before = dict(db.execute("SELECT stage, started_at FROM job_stages WHERE job_id=1 AND state='done'").fetchall())
+    worker.send_signal(signal.SIGKILL)
+    worker.wait()
+    assert set(before) == {"detect", "sfm", "georef"}
+    assert db.execute("SELECT state FROM jobs WHERE id=1").fetchone()[0] == "running"  # as the kill left it
+    subprocess.run(cmd, env=env, cwd=ROOT, check=True, timeout=600, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    after = dict(db.execute("SELECT stage, started_at FROM job_stages WHERE job_id=1 AND state='done'").fetchall())
+    assert {k: after[k] for k in before} == before  # finished stages were not run again
+    assert {"dense", "stocks", "register", "reflectance"} <= set(after)
+    assert db.execute("SELECT state FROM jobs ORDER BY id").fetchall() == [("done",), ("done",)]
+
+
+def test_dask_cluster_gives_the_same_rows(tmp_path: Path, passes: Path) -> None:
+    from distributed import LocalCluster
+
+    from processing.cluster import process_pending
+
+    local = _setup(tmp_path / "local", passes)
+    process_pending(local)
+    remote = _setup(tmp_path / "dask", passes)
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
+        states = process_pending(remote, cluster=cluster.scheduler_address)
+    assert set(states.values()) == {"done"}
+    a, b = _rows(local.logbook), _rows(remote.logbook)
+    assert a == b
+    assert len(a["observations"]) > 0
+    shutil.rmtree(tmp_path / "local" / "work", ignore_errors=True)
