@@ -30,7 +30,15 @@ from typing import Any, Literal
 
 import numpy as np
 
-from processing.register_assign import FRAGMENT, MERGED, AssignParams, Element, assign, candidate_tables
+from processing.register_assign import (
+    FRAGMENT,
+    MERGED,
+    SINGLE,
+    AssignParams,
+    Element,
+    assign,
+    candidate_tables,
+)
 from processing.register_field import DeformationField
 from processing.register_icp import IcpResult, refine
 from processing.register_stocks import (
@@ -135,7 +143,46 @@ def _global(tgt: Side, ref: Side, params: AssignParams) -> tuple[list[Element], 
         logger.debug("ICP refused %d assigned elements; assigning again", len(refused))
         banned |= refused
     kept = [e for e in elements if _confirmed(fitted[e.key], params)]
+    kept = _fill_gaps(tgt, ref, kept, fitted, params)
     return kept, [fitted[e.key] for e in kept]
+
+
+def _fill_gaps(
+    tgt: Side,
+    ref: Side,
+    chain: list[Element],
+    fitted: dict[tuple[int, int, int], IcpResult],
+    params: AssignParams,
+) -> list[Element]:
+    """Offer each target stock left out to the one free reference stock where its neighbours' displacement
+    puts it, and keep the pair if ICP confirms it: a sparse or half-hidden stock scores low on shape but
+    aligns well. Order along the row is kept (the candidate lies between the same neighbours)."""
+    if not chain:
+        return chain
+    out = list(chain)
+    for i in range(len(tgt.stocks)):
+        if any(i in e.targets for e in out):
+            continue
+        before = [e for e in out if e.targets[-1] < i]
+        after = [e for e in out if e.targets[0] > i]
+        near = min(before[-1:] + after[:1], key=lambda e: abs(tgt.anchor[e.targets[0], 0] - tgt.anchor[i, 0]))
+        lo = before[-1].references[-1] + 1 if before else 0
+        hi = after[0].references[0] if after else len(ref.stocks)
+        if hi <= lo:
+            continue
+        want = tgt.anchor[i] + near.displacement
+        dist = np.linalg.norm(ref.anchor[lo:hi] - want, axis=1)
+        gap_m = abs(tgt.anchor[near.targets[0], 0] - tgt.anchor[i, 0])
+        close = np.flatnonzero(dist <= params.tolerance_m + params.drift_per_m * gap_m)
+        if len(close) != 1:
+            continue  # none, or ambiguous: leave it unmatched
+        j = lo + int(close[0])
+        e = Element(SINGLE, (i,), (j,), ref.anchor[j] - tgt.anchor[i], 0.0)
+        fit = fitted.get(e.key) or refine(tgt, ref, e)
+        fitted[e.key] = fit
+        if _confirmed(fit, params):
+            out = before + [e] + after
+    return out
 
 
 def _confirmed(fit: IcpResult, params: AssignParams) -> bool:

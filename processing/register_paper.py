@@ -17,7 +17,7 @@ from processing.register_icp import IcpResult, icp, translation
 from processing.register_stocks import Side
 
 GROUP = 3
-GROUP_DIST_M = (0.5, 0.1)  # ICP correspondence distances for whole groups, coarse to fine
+GROUP_DIST_M = (0.5, 0.1, 0.03)  # ICP correspondence distances for whole groups, coarse to fine
 STOCK_DIST_M = 0.015
 
 
@@ -40,7 +40,8 @@ def paper_assign(tgt: Side, ref: Side) -> tuple[list[Element], list[IcpResult]]:
                 continue
             dst = np.concatenate([ref.coarse[k] for k in r_groups[h]])
             fit = icp(src, dst, translation(dst.mean(axis=0) - src.mean(axis=0)), GROUP_DIST_M[0], 30)
-            fit = icp(src, dst, fit.transform, GROUP_DIST_M[1], 30)
+            for dist in GROUP_DIST_M[1:]:  # inliers counted at the tightest distance
+                fit = icp(src, dst, fit.transform, dist, 30)
             if best is None or fit.inliers > best[1].inliers:
                 best = (h, fit)
         assert best is not None  # g itself is always a candidate

@@ -168,7 +168,7 @@ def build_side(
     stocks = [stocks[k] for k in order]
     local = [local[k] for k in order]
     fine = voxel_downsample(local, fine_m)
-    coarse = voxel_downsample(fine, coarse_m)
+    coarse = without_strays(voxel_downsample(fine, coarse_m))
     anchor = np.array([foot(p) for p in coarse]).reshape(-1, 3)
     lev = levelling(coarse, anchor)
     if not np.allclose(lev, np.eye(3)):
@@ -183,6 +183,23 @@ def build_side(
         len(pairs), DIM
     )
     return Side(stocks, frame, fine, coarse, anchor, desc, pair_anchor, pair_desc)
+
+
+def without_strays(
+    clouds: list[np.ndarray], radius_m: float = 0.08, min_neighbours: int = 4
+) -> list[np.ndarray]:
+    """Drop points with fewer than ``min_neighbours`` others within ``radius_m``: stray dense-matching
+    points would otherwise draw blobs into the shape descriptors and pull the feet."""
+    from scipy.spatial import cKDTree
+
+    if not clouds or sum(len(c) for c in clouds) == 0:
+        return clouds
+    allp = np.concatenate(clouds)
+    counts = cKDTree(allp).query_ball_point(allp, radius_m, return_length=True) - 1
+    need = min(min_neighbours, 0.25 * float(np.median(counts)))  # sparse clouds: fewer neighbours anyway
+    keep = np.split(counts >= need, np.cumsum([len(c) for c in clouds])[:-1])
+    # a stock made only of strays keeps its points rather than vanishing
+    return [c[k] if k.sum() >= 5 else c for c, k in zip(clouds, keep, strict=True)]
 
 
 def levelling(coarse: list[np.ndarray], anchor: np.ndarray) -> np.ndarray:
