@@ -292,3 +292,19 @@ def test_a_long_stretch_missing_from_the_target_splits_no_identity() -> None:
     assert len(result["target"]) == 21
     assert all(t["match"] == truth.reference_ids[t["id"]][0] for t in result["target"])
     assert sorted(result["unmatched_reference"]) == sorted(hole)
+
+
+def test_stray_points_and_a_sparse_target_keep_identities() -> None:
+    ref, tgt, truth = make_pair(14, 24, drift=Drift(along_m=9, across_m=2, roll_deg=2), points_per_stock=900)
+    rng = np.random.default_rng(3)
+    keep = rng.random(len(tgt.points)) < 0.3  # a third of the density
+    pts, ids = tgt.points[keep].copy(), tgt.stock_id[keep]
+    stray = rng.random(len(pts)) < 0.05  # 5 % of points thrown up to 25 cm off
+    pts[stray] += rng.uniform(-0.25, 0.25, (int(stray.sum()), 3))
+    result = register(ref.points, ref.stock_id, pts, ids)
+    for t in result["target"]:
+        want = truth.reference_ids[t["id"]]
+        assert sorted([t["match"], *t.get("merged_with", [])] if t["match"] is not None else []) == sorted(
+            want
+        )
+    assert np.median(foot_residuals(result, truth)) < 0.01
