@@ -270,6 +270,7 @@ class Daemon:
         self.control: ControlServer | None = None
         self.button: Button | None = None
         self.acq: Acquisition | None = None
+        self.last_acq: dict[str, Any] | None = None  # summary of the last acquisition this run let go of
         self.policy = self._new_policy()
         self.latencies: deque[float] = deque(maxlen=100_000)  # trigger -> committed, seconds
         self.lateness: deque[float] = deque(maxlen=100_000)  # due -> trigger sent, seconds
@@ -621,14 +622,15 @@ class Daemon:
         with self._ctl:
             state = self.sm.state
             if state == State.ERROR:
+                if self.acq is not None:
+                    self._retire("error", self.sm.message)
                 self.sm.to(State.IDLE, "error acknowledged")
-                self.acq = None
                 return {"state": self.sm.state.value}
             if state == State.FINISHING and force and self.acq is not None:
                 left = self._pending_files(self.acq.id)
                 self._set_acquisition(self.acq.id, "interrupted", f"stop forced with {left} files still on the camera")
+                self._retire("interrupted", f"stop forced with {left} files still on the camera")
                 self.sm.to(State.IDLE, f"stop forced, {left} files left")
-                self.acq = None
                 return {"state": self.sm.state.value, "files_left": left}
             if state != State.RECORDING or self.acq is None:
                 raise CaptureError(f"not recording (the daemon is {state})")
@@ -666,10 +668,17 @@ class Daemon:
                 return
             self._event("capture", "closed", f"acquisition {acq.id} closed: {msg}",
                         {**self._acq_counts(), "job": job, "missing": given_up}, acq.id)
-            self.acq = None
-            if self.fixlog is not None:
-                self.fixlog.acquisition_id = None
+            self._retire("closed", msg, job=job)
             self.sm.to(State.IDLE, f"acquisition {acq.id} closed: {msg}; job {job} queued")
+
+    def _retire(self, state: str, message: str, **extra: Any) -> None:
+        """The current acquisition is over (for this run): keep its summary for status, let go of it."""
+        summary = self._acq_summary()
+        if summary is not None:
+            self.last_acq = {**summary, "state": state, "message": message, **extra}
+        self.acq = None
+        if self.fixlog is not None:
+            self.fixlog.acquisition_id = None
 
     def _image_acq(self, image_id: int) -> int | None:
         assert self.logbook is not None
@@ -743,6 +752,7 @@ class Daemon:
             "since_s": round(now - self.sm.since_mono, 3),
             "status": self.status_line(),
             "acquisition": self._acq_summary(),
+            "last_acquisition": self.last_acq,
             "files_pending": pending,
             "camera": {"connected": self.link.connected, "serial": self.link.serial, "error": self.link.last_error,
                        "gaps": len(self.link.gaps), "geotag": self.geotag_enabled and self.link.geotag_supported},

@@ -123,7 +123,7 @@ def test_start_refused_without_camera_then_error_acknowledged() -> None:
 
         raise DeviceNotFound("no Sequoia on the bus")
 
-    with rig(Row(length_m=5), open_camera=no_camera, start_timeout_s=0.2) as r:
+    with rig(Row(length_m=5), open_camera=no_camera, start_timeout_s=0.2, ready_timeout_s=0.3) as r:
         with pytest.raises(CaptureError, match="camera not connected.*no Sequoia"):
             r.daemon.start_recording("1")
         assert r.daemon.sm.state == State.ERROR and "camera not connected" in r.daemon.sm.message
@@ -136,11 +136,11 @@ def test_start_refused_without_camera_then_error_acknowledged() -> None:
 
 
 def test_camera_unplugged_mid_row_reconnects_and_records_the_gap() -> None:
-    row = Row(length_m=40)
+    row = Row(length_m=32)
     away_s = 5.0 / row.scale  # 5 s of the unscaled row
     with rig(row) as r:
         r.daemon.start_recording("3", "target")
-        r.drive(until_m=15)
+        r.drive(until_m=11)
         before = len(r.captures())
         r.vs.unplug()
         t_unplug = time.monotonic()
@@ -203,20 +203,25 @@ def test_garbage_on_the_gnss_line_and_a_lost_fix(tmp_path: Path) -> None:
 
 
 def test_interrupted_downloads_resume_in_the_next_daemon(tmp_path: Path) -> None:
+    from device.ptp import OperationCode
+
     row = Row(length_m=8)
-    # a slow USB (1 MB/s): files pile up on the camera while the row is driven
-    with rig(row, tmp=tmp_path, camera={"usb_mb_per_s": 1.0}) as a:
+    # downloads after Stop, so the first GetPartialObject is the first chunk of the first file: the cable
+    # comes out 2000 bytes into its second chunk
+    with rig(row, tmp=tmp_path, download="after") as a:
         a.daemon.start_recording("9")
         a.drive()
+        assert a.daemon.downloader.stats.files == 0
+        a.vs.unplug(on_operation=OperationCode.GetPartialObject, after_in_bytes=16 * 1024 + 2000)
         a.daemon.stop_recording()
         assert a.daemon.sm.state == State.FINISHING
-        a.vs.unplug(after_in_bytes=40_000)  # mid-file: the driver keeps whole chunks in the .part
         wait_until(lambda: not a.daemon.link.connected, 10, "the unplug to strike")
         first = a.images()
         committed = a.captures()
     # daemon A is gone (a shutdown while finishing: the acquisition is interrupted, resumable)
     parts = sorted((tmp_path / "data").rglob("*.part"))
-    assert parts and all(p.stat().st_size % (16 * 1024) == 0 and p.stat().st_size > 0 for p in parts)
+    assert [p.name for p in parts] == [first[0]["name"] + ".part"]
+    assert parts[0].stat().st_size == 16 * 1024  # whole chunks only
     pending = [im for im in first if not im["downloaded"]]
     assert pending
     a.vs.replug()
@@ -226,10 +231,13 @@ def test_interrupted_downloads_resume_in_the_next_daemon(tmp_path: Path) -> None
         db.close()
         assert acq["state"] == "interrupted" and "resumable" in acq["state_message"]
         wait_until(lambda: all(im["downloaded"] for im in b.images()), 60, "the pending files")
-        assert b.daemon.downloader.stats.resumed >= 1
+        assert b.daemon.downloader.stats.resumed == 1
         images = b.images()
         _check_files(b, images)
-        assert [dict(c) for c in b.captures()] == [dict(c) for c in committed]  # untouched by the restart
+        def record(c) -> dict:
+            return {k: c[k] for k in c.keys() if k != "state"}  # noqa: SIM118 (sqlite3.Row iterates values)
+
+        assert [record(c) for c in b.captures()] == [record(c) for c in committed]  # untouched by the restart
         assert not list((tmp_path / "data").rglob("*.part"))
         # resume the row itself: same acquisition, capture numbers go on
         reply = b.daemon.start_recording(resume=True)
@@ -267,7 +275,7 @@ def _integrity(tmp: Path) -> str:
 @pytest.mark.parametrize("min_free_mb", [0.5, 0.0], ids=["free-space-guard", "ENOSPC"])
 def test_disk_full_stops_recording_cleanly(tmp_path: Path, min_free_mb: float,
                                           monkeypatch: pytest.MonkeyPatch) -> None:  # fmt: skip
-    row = Row(length_m=40)
+    row = Row(length_m=15)  # 2 MB hold ~14 captures (7 m)
     if not min_free_mb:
         # the downloader's space check blind (as with another writer filling the disk between its check and
         # the write): the write itself hits ENOSPC on the real tmpfs
@@ -298,3 +306,74 @@ def test_disk_full_stops_recording_cleanly(tmp_path: Path, min_free_mb: float,
         with pytest.raises(CaptureError, match="disk full"):  # a new start is refused while it stays full
             r.daemon.start_recording("12")
     assert _integrity(tmp_path) == "ok"
+
+
+def test_systemd_ready_status_and_watchdog_only_while_every_loop_lives(monkeypatch: pytest.MonkeyPatch) -> None:
+    import socket
+    import tempfile
+    import threading
+
+    path = str(Path(tempfile.mkdtemp(prefix="vmsd")) / "notify")
+    sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    sock.bind(path)
+    sock.settimeout(5)
+    monkeypatch.setenv("NOTIFY_SOCKET", path)
+    monkeypatch.setenv("WATCHDOG_USEC", "600000")  # pings every 0.3 s
+    monkeypatch.delenv("WATCHDOG_PID", raising=False)
+
+    def recv_until(pred, timeout=10.0) -> list[str]:
+        got, deadline = [], time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            msg = sock.recv(4096).decode()
+            got.append(msg)
+            if pred(msg):
+                return got
+        raise AssertionError(f"not seen in {got}")
+
+    with rig(Row(length_m=5)) as r:
+        ready = recv_until(lambda m: m.startswith("READY=1"))[-1]
+        assert "STATUS=idle" in ready and "camera ok" in ready
+        recv_until(lambda m: m == "WATCHDOG=1")
+        r.daemon.start_recording("2")
+        seen = recv_until(lambda m: m.startswith("STATUS=recording"))
+        assert any(m.startswith("STATUS=starting") for m in seen)
+        # wedge one loop (the logbook writer): the pings stop until it lives again
+        gate = threading.Event()
+        r.daemon.logbook.submit(lambda conn: gate.wait(10))
+        wait_until(lambda: r.daemon.watchdog.withheld > 0, 10, "the watchdog to withhold its ping")
+        assert "logbook" in r.daemon.watchdog.stale()
+        sock.settimeout(0.1)
+        with contextlib.suppress(TimeoutError):
+            while True:
+                sock.recv(4096)  # drain what was sent before the wedge
+        time.sleep(0.7)  # more than two ping periods: none may come while wedged
+        wedged = []
+        with contextlib.suppress(TimeoutError):
+            while True:
+                wedged.append(sock.recv(4096).decode())
+        assert "WATCHDOG=1" not in wedged, wedged
+        gate.set()
+        sock.settimeout(5)
+        recv_until(lambda m: m == "WATCHDOG=1")
+        r.daemon.stop_recording()
+        recv_until(lambda m: m.startswith("STATUS=idle"))
+    sock.close()
+
+
+def test_button_starts_and_stops(tmp_path: Path) -> None:
+    from capture.button import EV_KEY, encode
+
+    fifo = tmp_path / "event7"
+    os.mkfifo(fifo)
+    with rig(Row(length_m=5), button_device=str(fifo), button_key="KEY_F5") as r:
+        fd = os.open(fifo, os.O_WRONLY)
+        try:
+            os.write(fd, encode(EV_KEY, 63, 1) + encode(EV_KEY, 63, 0))  # KEY_F5
+            assert r.daemon.sm.wait_for({State.RECORDING}, 10)
+            r.drive()
+            time.sleep(0.6)  # the key's debounce (0.5 s) since the first press
+            os.write(fd, encode(EV_KEY, 63, 1) + encode(EV_KEY, 63, 0))
+            assert r.daemon.sm.wait_for({State.IDLE}, 30)
+        finally:
+            os.close(fd)
+        assert len(r.captures()) >= 5 and r.daemon.last_acq["state"] == "closed"
