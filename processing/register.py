@@ -115,10 +115,15 @@ def register_stocks(
             elements, fits = paper_assign(tgt, ref)
     result = _result(ref, tgt, elements, fits, method)
     result["seconds"] = round(time.perf_counter() - t0, 4)
+    matched = sum(t["match"] is not None for t in result["target"])
+    if min(len(ref.stocks), len(tgt.stocks)) >= 8 and matched < 0.5 * min(len(ref.stocks), len(tgt.stocks)):
+        logger.warning(
+            "only %d of %d target stocks matched: is the georeferencing off by more than the search bound "
+            "(max_along_m / max_across_m)? The few matches may then be wrong.", matched, len(tgt.stocks),
+        )  # fmt: skip
     logger.info(
         "registered %d target stocks onto %d (%s): %d matched, %d unmatched reference, %.2f s",
-        len(tgt.stocks), len(ref.stocks), method, sum(t["match"] is not None for t in result["target"]),
-        len(result["unmatched_reference"]), result["seconds"],
+        len(tgt.stocks), len(ref.stocks), method, matched, len(result["unmatched_reference"]), result["seconds"],
     )  # fmt: skip
     return result
 

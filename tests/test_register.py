@@ -308,3 +308,17 @@ def test_stray_points_and_a_sparse_target_keep_identities() -> None:
             want
         )
     assert np.median(foot_residuals(result, truth)) < 0.01
+
+
+def test_an_offset_beyond_the_search_bound_is_flagged(caplog: pytest.LogCaptureFixture) -> None:
+    ref, tgt, truth = make_pair(15, 24, drift=Drift(along_m=25.0), points_per_stock=400)
+    with caplog.at_level("WARNING", logger="processing.register"):
+        narrow = register(ref.points, ref.stock_id, tgt.points, tgt.stock_id)
+    assert "search bound" in caplog.text
+    assert sum(t["match"] is not None for t in narrow["target"]) < len(narrow["target"]) // 2
+    wide = register(ref.points, ref.stock_id, tgt.points, tgt.stock_id, params=AssignParams(max_along_m=30.0))
+    assert all(
+        t["match"] == next(iter(truth.reference_ids[t["id"]]), None)
+        for t in wide["target"]
+        if t["status"] != "merged"
+    )
