@@ -124,7 +124,8 @@ Opener = Callable[[], Sequoia]
 
 class CameraLink:
     """Keeps one Sequoia open: ``camera`` is usable while ``connected``; ``lost(err)`` hands it back for
-    reopening. ``on_connect(camera, gap)`` runs (on the link's thread, gate held) after every (re)open."""
+    reopening. ``on_connect(camera, gap)`` runs on the link's thread after every (re)open (take the gate
+    to use the camera there)."""
 
     def __init__(
         self,
@@ -231,8 +232,7 @@ class CameraLink:
             self._connected.set()
             if self.on_connect is not None and self.camera is not None:
                 try:
-                    with self.gate.urgent():
-                        self.on_connect(self.camera, gap)
+                    self.on_connect(self.camera, gap)
                 except DeviceDisconnected as err:
                     self.lost(err)
                 except Exception:

@@ -277,6 +277,7 @@ class Daemon:
         self.phases: deque[tuple[float, float, float]] = deque(maxlen=100_000)  # capture, readings, commit
         self.geotag_enabled = self.settings.geotag
         self._max_span_s = 2 * self.settings.fix_timeout_s  # no interpolation across a fix loss
+        self._clock_synced_mono: float | None = None
         self.fix_lost = False
         self._fixes: deque[Fix] = deque(maxlen=600)
         self._frame: LocalFrame | None = None
@@ -556,7 +557,9 @@ class Daemon:
             )
         if self.downloader is not None and not self.downloader.clear_disk_full():
             raise CaptureError(f"{self.downloader.disk_full}; free some space in {self.data_dir} first")
-        self._sync_clock()
+        if self._clock_synced_mono is None or time.monotonic() - self._clock_synced_mono > 600:
+            self._sync_clock()  # at once to the nearest second, then to the millisecond beside recording
+            self._sync_clock_soon()
         db = self.logbook.reader()
         try:
             if resume not in (None, False):
@@ -823,29 +826,43 @@ class Daemon:
             return None
         return latest.time + dt.timedelta(seconds=time.monotonic() - latest.recv_mono)
 
-    def _sync_clock(self, cam: Sequoia | None = None) -> None:
-        """Camera clock <- GNSS time (the gate must be held when ``cam`` is given)."""
+    def _sync_clock(self, precise: bool = False) -> bool:
+        """Camera clock <- GNSS time. PTP's DateTime has whole seconds: ``precise`` waits (outside the gate,
+        up to a second) for GNSS time to reach a whole second and sets it then (error ~ ms); otherwise the
+        nearest second is set at once (error <= 0.5 s). True if set."""
         if not self.settings.clock_sync:
-            return
+            return False
         when = self.gnss_now()
         if when is None:
             logger.info("no GNSS time yet: camera clock left as is")
-            return
+            return False
+        if precise:
+            if self._stop.wait(1.0 - when.microsecond / 1e6):
+                return False
+            when = self.gnss_now() or when
+        stamp = (when + dt.timedelta(microseconds=500_000)).replace(microsecond=0)
         try:
-            if cam is not None:
-                cam.set_datetime(when)
-            else:
-                with self.link.gate.urgent():
-                    if self.link.camera is not None and self.link.connected:
-                        self.link.camera.set_datetime(when)
+            with self.link.gate.urgent():
+                if self.link.camera is None or not self.link.connected:
+                    return False
+                self.link.camera.set_datetime(stamp)
         except DeviceDisconnected as err:
             self.link.lost(err)
+            return False
         except (DeviceError, ValueError) as err:
             logger.warning("camera clock not set: %s", err)
+            return False
+        self._clock_synced_mono = time.monotonic()
+        logger.info("camera clock set to GNSS time %s%s", stamp.isoformat(), "" if precise else " (nearest second)")
+        return True
+
+    def _sync_clock_soon(self) -> None:
+        """A precise clock sync on a thread of its own (it waits for a whole GNSS second)."""
+        threading.Thread(target=self._sync_clock, args=(True,), name="clock-sync", daemon=True).start()
 
     # -- camera ---------------------------------------------------------------------------------------
     def _on_camera_connect(self, cam: Sequoia, gap: CameraGap | None) -> None:
-        self._sync_clock(cam)
+        self._sync_clock(precise=True)
         if gap is None:
             self._event("camera", "connected", f"camera {self.link.serial} connected",
                         {"serial": self.link.serial, "geotag": self.link.geotag_supported})

@@ -377,3 +377,27 @@ def test_button_starts_and_stops(tmp_path: Path) -> None:
         finally:
             os.close(fd)
         assert len(r.captures()) >= 5 and r.daemon.last_acq["state"] == "closed"
+
+
+@pytest.mark.parametrize("geotag", [True, False], ids=["firmware-with-SetGeotag", "firmware-1.2.0"])
+def test_gnss_time_to_the_camera_clock_and_geotags_where_supported(geotag: bool) -> None:
+    from device.ptp import OperationCode
+
+    wrong = dt.datetime(2019, 1, 1, tzinfo=dt.UTC)  # the camera's clock after a flat battery
+    with rig(Row(length_m=6), camera={"geotag": geotag, "start_time": wrong}) as r:
+        r.daemon.start_recording("1")
+        gnss = r.daemon.gnss_now()
+        assert gnss is not None and abs((r.vs.now() - gnss).total_seconds()) <= 0.55  # nearest second at once
+        # then to the millisecond, at a whole GNSS second (PTP DateTime has whole seconds)
+        wait_until(lambda: abs((r.vs.now() - r.daemon.gnss_now()).total_seconds()) < 0.05, 3, "a precise clock")
+        r.drive()
+        r.finish()
+        caps = r.captures()
+        sent = [op for op, _tid, _p in r.vs.commands]
+        if geotag:
+            assert len(r.vs.geotags) == len(caps) and sent.count(OperationCode.SetGeotag) == len(caps)
+            g, c = r.vs.geotags[-1], caps[-1]
+            assert abs(g.latitude_e7 / 1e7 - c["lat"]) < 1e-5 and abs(g.longitude_e7 / 1e7 - c["lon"]) < 1e-5
+        else:
+            assert r.vs.geotags == [] and OperationCode.SetGeotag not in sent
+        assert all(c["camera_time"].startswith(gnss.strftime("%Y%m%d")) for c in caps)
