@@ -18,8 +18,10 @@ The result is what ``result.json`` holds::
 (one of several target clusters of the same reference stock). ``transform`` is a row-major 4x4 matrix
 mapping the target stock's absolute coordinates onto the reference, null when unmatched. Stocks are listed
 in row order. Methods: ``global`` (ours: exact order-preserving assignment over the whole row, see
-``register_assign``) and ``paper`` (the baseline: groups of 3 against the previous, current and next
-reference groups, see ``register_paper``).
+``register_assign``, each assigned element then aligned and confirmed by ICP, see ``register_icp``) and
+``paper`` (the baseline: groups of 3 against the previous, current and next reference groups, see
+``register_paper``). ``AssignParams.max_along_m`` / ``max_across_m`` bound the search by the GNSS error
+(default 16 m / 4 m); a row that is off by more gets few (possibly wrong) matches and a logged warning.
 """
 
 from __future__ import annotations
@@ -116,7 +118,8 @@ def register_stocks(
     result = _result(ref, tgt, elements, fits, method)
     result["seconds"] = round(time.perf_counter() - t0, 4)
     matched = sum(t["match"] is not None for t in result["target"])
-    if min(len(ref.stocks), len(tgt.stocks)) >= 8 and matched < 0.5 * min(len(ref.stocks), len(tgt.stocks)):
+    few = matched < 0.5 * min(len(ref.stocks), len(tgt.stocks))
+    if method == "global" and min(len(ref.stocks), len(tgt.stocks)) >= 8 and few:
         logger.warning(
             "only %d of %d target stocks matched: is the georeferencing off by more than the search bound "
             "(max_along_m / max_across_m)? The few matches may then be wrong.", matched, len(tgt.stocks),

@@ -12,7 +12,8 @@ where d is the element's displacement (reference foot - target foot, after the b
 drift keeps d nearly equal between neighbours, a wrong shift by one stock does not. Stocks before the
 chain's first element and after its last are free (the passes start and end at different stocks); between
 elements at most ``max_gap`` stocks may be skipped on each side. The DP visits every chain of that model,
-so its optimum is exact. Candidates are bounded by the GNSS uncertainty (``max_along_m``, ``max_across_m``).
+so its optimum is exact; a longer hole splits the row, and the stocks before and after the best chain are
+solved again the same way. Candidates are bounded by the GNSS uncertainty (``max_along_m``, ``max_across_m``).
 """
 
 from __future__ import annotations
