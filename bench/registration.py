@@ -88,6 +88,7 @@ from processing.register import register
 t1 = time.perf_counter()
 ref, tgt = read_ply(sys.argv[1]), read_ply(sys.argv[2])
 t2 = time.perf_counter()
+base_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # imports and the two clouds
 runs, cpu = [], []
 for _ in range(3):  # the first run also pays first-call costs (lazy imports, allocator)
     t, c = time.perf_counter(), time.process_time()
@@ -98,7 +99,8 @@ print(json.dumps({"points": [len(ref.points), len(tgt.points)], "stocks": [len(r
                   "register_first_s": runs[0], "register_median_s": sorted(runs)[1],
                   "cpu_first_s": cpu[0], "cpu_median_s": sorted(cpu)[1], "import_s": round(t1 - t0, 3),
                   "read_ply_s": round(t2 - t1, 3),
-                  "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)}))
+                  "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
+                  "rss_before_register_mb": round(base_mb, 1)}))
 """
 
 

@@ -322,3 +322,18 @@ def test_an_offset_beyond_the_search_bound_is_flagged(caplog: pytest.LogCaptureF
         for t in wide["target"]
         if t["status"] != "merged"
     )
+
+
+def test_generator_truth_is_consistent() -> None:
+    ref, tgt, truth = make_pair(
+        16, 30, drift=Drift(along_m=10, across_m=2, yaw_deg=3, roll_deg=2, bend_m=0.3)
+    )
+    assert set(np.unique(tgt.stock_id)) == set(truth.reference_ids) and ref.points.dtype == np.float64
+    for tid, refs in truth.reference_ids.items():
+        if refs:  # the truth transform puts the target foot on the reference foot
+            moved = apply(truth.transforms[tid], truth.target_base[tid])
+            assert np.linalg.norm(moved - truth.reference_base[refs[0]]) < 1e-6
+    assert len(truth.merged) == 1 and len(truth.reference_ids[truth.merged[0]]) == 2
+    assert truth.new and truth.missing
+    # the passes start and end at different stocks, and the target is 10 m off
+    assert np.linalg.norm(tgt.points.mean(axis=0) - ref.points.mean(axis=0)) > 5
