@@ -3,8 +3,12 @@
 The real daemon (trigger loop, downloader, logbook writer, GNSS reader) drives a row through the test rig:
 a virtual receiver on a pty (10 Hz x scale) and a virtual Sequoia with Sequoia-sized files over a USB of
 ``--usb-mbps``, so the downloader is busy for the whole row and every trigger has to get past it.
-Latency = host trigger time (just before InitiateCapture) -> the capture row committed (fsync'd).
-Target: p99 < 50 ms. Also reported: lateness (due -> triggered), spacing error against the truth, files.
+Latency = host trigger time (just before InitiateCapture) -> the capture row committed (fsync'd), split
+into capture (InitiateCapture -> CaptureComplete and the five ObjectInfos: the camera's time), readings
+(sunshine, status, temperatures, angles) and commit. Target: p99 < 50 ms. Also reported: lateness (the
+track reached the trigger position -> InitiateCapture sent: waiting for the downloader's chunk and the
+loop's wake-up), host = lateness + readings + commit (the daemon's own share), spacing error against the
+truth, files downloaded while driving.
 
     .venv/bin/python bench/capture_loop.py                  # 30 m at 1-1.5 m/s in real time
     .venv/bin/python bench/capture_loop.py --length 100 --scale 4 --rgb-mb 0.05 --band-mb 0.025
@@ -36,11 +40,13 @@ def main() -> None:
     ap.add_argument("--usb-mbps", type=float, default=20.0, help="virtual USB bulk-IN speed, MB/s (0: instant)")
     ap.add_argument("--latency", type=float, default=0.0, help="camera capture latency, s")
     ap.add_argument("--chunk-kb", type=int, default=256, help="GetPartialObject chunk, KiB")
+    ap.add_argument("--distinct", action="store_true",
+                    help="distinct bytes per capture (the virtual camera then copies ~15 MB per capture)")
     args = ap.parse_args()
     logging.basicConfig(level=logging.ERROR)
 
     row = Row(length_m=args.length, scale=args.scale)
-    source = sized_source(int(args.rgb_mb * 1e6), int(args.band_mb * 1e6))
+    source = sized_source(int(args.rgb_mb * 1e6), int(args.band_mb * 1e6), distinct=args.distinct)
     camera = {"image_source": source, "usb_mb_per_s": args.usb_mbps or None, "capture_latency_s": args.latency}
     with tempfile.TemporaryDirectory(prefix="vmbench") as tmp, rig(
         row, camera=camera, tmp=Path(tmp), spacing_m=args.spacing, download_chunk_bytes=args.chunk_kb * 1024,
@@ -74,6 +80,9 @@ def main() -> None:
             "missed": d.status()["acquisition"] and 0, "usb_mbps": args.usb_mbps,
             "rgb_mb": args.rgb_mb, "band_mb": args.band_mb, "chunk_kb": args.chunk_kb,
         }  # fmt: skip
+        host = [(lt + p[1] + p[2]) * 1e3 for lt, p in zip(d.lateness, d.phases, strict=False)]
+        out["host_p50_ms"] = round(percentile(host, 0.5), 2)  # lateness + readings + commit: the daemon's part
+        out["host_p99_ms"] = round(percentile(host, 0.99), 2)
         for i, name in enumerate(("capture", "readings", "commit")):
             ph = [p[i] * 1e3 for p in d.phases]
             out[f"{name}_p50_ms"] = round(percentile(ph, 0.5), 2)

@@ -164,6 +164,8 @@ def test_kill_9_mid_row_then_restart_and_resume(tmp_path: Path) -> None:
         assert _query(tmp_path, "SELECT * FROM events WHERE kind='interrupted'")
         st = json.loads(second.cli("status", "--json"))
         assert st["state"] == "idle"
+        human = second.cli("status")
+        assert human.startswith("idle") and "camera ok" in human and "spacing 0.500 m" in human
         # files left on the (fresh, empty) virtual camera: looked for, reported, nothing invented
         wait_until(lambda: json.loads(second.cli("status", "--json"))["downloads"]["given_up"]
                    + len(_query(tmp_path, "SELECT id FROM images WHERE downloaded=1")) >= len(images), 60,

@@ -48,16 +48,23 @@ def small_source(seq: int, when: dt.datetime) -> dict[str, bytes]:
     return out
 
 
-def sized_source(rgb_bytes: int, band_bytes: int) -> Callable[[int, dt.datetime], dict[str, bytes]]:
+def sized_source(rgb_bytes: int, band_bytes: int, *, distinct: bool = True) -> Callable[[int, dt.datetime], dict[str, bytes]]:
     """Like :func:`small_source` with chosen sizes (a real Sequoia: RGB ~6 MB, bands ~2.4 MB); each file is
-    the band's body behind its own 8-byte head, so building a capture costs one copy, not a generation."""
+    the band's body behind its own 8-byte head, so building a capture costs one copy, not a generation.
+    ``distinct=False`` hands out the same bytes for every capture (no copy at all: a benchmark's camera
+    then costs only its PTP conversation)."""
     bodies = {}
     for i, band in enumerate(BANDS):
         size = rgb_bytes if band == "RGB" else band_bytes
         pattern = bytes((i * 7 + k) % 251 for k in range(251))
         bodies[band] = (pattern * (size // 251 + 1))[: max(size - 8, 0)]
 
+    same = {band: (b"\xff\xd8\xff\xe0" if band == "RGB" else b"II*\x00") + bytes(4) + body
+            for band, body in bodies.items()}  # fmt: skip
+
     def source(seq: int, when: dt.datetime) -> dict[str, bytes]:
+        if not distinct:
+            return same
         return {
             band: (b"\xff\xd8\xff\xe0" if band == "RGB" else b"II*\x00") + seq.to_bytes(4, "little") + body
             for band, body in bodies.items()
