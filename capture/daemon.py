@@ -228,6 +228,17 @@ def _iso(t: dt.datetime | None = None) -> str:
     return t.isoformat(timespec="milliseconds").replace("+00:00", "Z")
 
 
+_GRADES = (("rtk", {4, 5}), ("dgps", {2, 3}), ("gps", {1, 6}))
+
+
+def gnss_grade(qualities: set[int | None]) -> str:
+    """The best grade among GGA qualities: rtk (4 fixed, 5 float), dgps (2, 3), gps (1, 6 DR), else none."""
+    for grade, codes in _GRADES:
+        if qualities & codes:
+            return grade
+    return "none"
+
+
 def band_of(name: str) -> str:
     """``IMG_180101_120000_0001_RGB.JPG`` -> ``RGB``."""
     stem = name.rsplit(".", 1)[0]
@@ -658,9 +669,11 @@ class Daemon:
             msg = f"{acq.captures} captures" + (f", {len(given_up)} files missing" if given_up else ", all files checked")
 
             def op(conn: sqlite3.Connection) -> int:
+                qualities = {r[0] for r in conn.execute(
+                    "SELECT DISTINCT fix_quality FROM captures WHERE acquisition_id=?", (acq.id,))}  # fmt: skip
                 conn.execute(
-                    "UPDATE acquisitions SET state='closed', state_message=?, closed_at=? WHERE id=?",
-                    (msg, _iso(), acq.id),
+                    "UPDATE acquisitions SET state='closed', state_message=?, closed_at=?, gnss_grade=? WHERE id=?",
+                    (msg, _iso(), gnss_grade(qualities), acq.id),
                 )
                 return jobs.queue(conn, acq.id)
 

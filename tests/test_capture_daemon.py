@@ -63,6 +63,13 @@ def test_fix_at_interpolates_extrapolates_and_knows_a_loss() -> None:
     assert fix_at([], 1.0, 0.5).method == "none"
 
 
+def test_gnss_grade_is_the_best_quality_seen() -> None:
+    from capture.daemon import gnss_grade
+
+    assert gnss_grade({1, 4, 0}) == "rtk" and gnss_grade({5}) == "rtk" and gnss_grade({2, 1}) == "dgps"
+    assert gnss_grade({1}) == "gps" and gnss_grade({0, None, 8}) == "none" and gnss_grade(set()) == "none"
+
+
 def test_band_of_file_names() -> None:
     assert band_of("IMG_180101_120000_0001_RGB.JPG") == "RGB"
     assert band_of("IMG_180101_120000_0001_nir.tif") == "NIR"
@@ -107,6 +114,7 @@ def test_short_row_through_the_control_socket() -> None:
         _check_files(r, images)
         assert all(im["path"].startswith(acq["uuid"] + "/") for im in images)
         assert acq["state"] == "closed" and acq["row"] == "7" and job["state"] == "queued"
+        assert acq["gnss_grade"] == "rtk" and acq["stopped_at"] and acq["closed_at"]
         c = caps[len(caps) // 2]
         assert c["fix_quality"] == 4 and c["fix_age_s"] < 0.1 and c["transaction_id"] > 0
         assert len(json.loads(c["sunshine"])) == 8 and c["status_mask"] is not None
