@@ -551,9 +551,11 @@ def _rgb_sensor(rgb: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     import cv2
 
     img = np.asarray(cv2.GaussianBlur(rgb, (0, 0), 0.6), np.float32)
-    img += rng.normal(0.0, 1.2, img.shape[:2])[..., None].astype(np.float32)
-    img += rng.normal(0.0, 0.8, img.shape).astype(np.float32)
-    return np.clip(img + 0.5, 0, 255).astype(np.uint8)
+    img += rng.standard_normal(img.shape[:2], dtype=np.float32)[..., None] * np.float32(1.2)
+    img += rng.standard_normal(img.shape, dtype=np.float32) * np.float32(0.8)
+    img += np.float32(0.5)
+    np.clip(img, 0, 255, out=img)
+    return img.astype(np.uint8)
 
 
 def _band_sensor(dn: np.ndarray, black: float, rng: np.random.Generator, noise: bool) -> np.ndarray:

@@ -28,6 +28,7 @@ MATERIAL_NAMES = ["sky", "ground", "bark", "young_bark", "cane", "shoot", "leaf"
                   "wire", "stake", "trees"]
 UP = np.array([0.0, 0.0, 1.0])
 TREELINE_MARGIN = 60.0  # metres from the plot to the forest edge
+LEAF_FAN = 10  # triangles per leaf
 
 
 @dataclass(frozen=True)
@@ -200,7 +201,7 @@ def tubes(lines: np.ndarray, radii: np.ndarray, sides: int) -> tuple[np.ndarray,
 
 def leaves(center: np.ndarray, normal: np.ndarray, size: np.ndarray,
            rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Five-lobed vine leaves, each a fan of 8 triangles around its centre, rim cupped away from it."""
+    """Five-lobed vine leaves, each a fan of 10 triangles around its centre, rim cupped away from it."""
     m = len(center)
     n = _unit(normal)
     e1 = np.cross(UP[None], n)
@@ -208,16 +209,16 @@ def leaves(center: np.ndarray, normal: np.ndarray, size: np.ndarray,
     e1[bad] = np.cross([1.0, 0.0, 0.0], n[bad])
     e1 = _unit(e1)
     e2 = np.cross(n, e1)
-    ang = np.linspace(0.0, 2.0 * math.pi, 8, endpoint=False)[None] + rng.uniform(-0.2, 0.2, (m, 1))
-    r = size[:, None] * (0.72 + 0.28 * np.cos(5.0 * (ang - math.pi / 2))) * rng.uniform(0.9, 1.1, (m, 8))
+    ang = np.linspace(0.0, 2.0 * math.pi, LEAF_FAN, endpoint=False)[None] + rng.uniform(-0.15, 0.15, (m, 1))
+    r = size[:, None] * (0.8 + 0.2 * np.cos(5.0 * (ang - math.pi / 2))) * rng.uniform(0.92, 1.08, (m, LEAF_FAN))
     cup = (rng.uniform(0.0, 0.25, m) * size)[:, None, None]
     ring = (center[:, None] + (r * np.cos(ang))[..., None] * e1[:, None] + (r * np.sin(ang))[..., None] * e2[:, None]
             - cup * n[:, None])
     v = np.concatenate([center[:, None], ring], axis=1).reshape(-1, 3)
-    nv = np.repeat(n, 9, axis=0)
-    idx = np.arange(1, 9)
-    fan = np.stack([np.zeros(8, np.int64), idx, np.roll(idx, -1)], -1)
-    t = (fan[None] + (np.arange(m) * 9)[:, None, None]).reshape(-1, 3)
+    nv = np.repeat(n, LEAF_FAN + 1, axis=0)
+    idx = np.arange(1, LEAF_FAN + 1)
+    fan = np.stack([np.zeros(LEAF_FAN, np.int64), idx, np.roll(idx, -1)], -1)
+    t = (fan[None] + (np.arange(m) * (LEAF_FAN + 1))[:, None, None]).reshape(-1, 3)
     return v, nv, t
 
 
@@ -390,7 +391,7 @@ def _leaves_on(ms: MeshSet, rng: np.random.Generator, lines: np.ndarray, length:
     size = rng.uniform(0.055, 0.09, m) * (0.65 + 0.35 * density) * (0.55 + 0.45 * stock.vigor)
     face = n3 * rng.choice([-1.0, 1.0], (m, 1)) * 0.8 + UP * rng.uniform(0.0, 0.9, (m, 1)) + rng.normal(0, 0.45, (m, 3))
     v, nv, t = leaves(node + petiole, face, size, rng)
-    variant = np.repeat(rng.random(m).astype(np.float32), 8)
+    variant = np.repeat(rng.random(m).astype(np.float32), LEAF_FAN)
     ms.add(v, nv, t, LEAF, owner=stock.id, variant=variant)
 
 def _treeline(ms: MeshSet, world: World, origin: np.ndarray) -> None:

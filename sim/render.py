@@ -37,7 +37,7 @@ import numpy as np
 
 from sim import geometry as G
 from sim.geometry import Canopy, SceneMesh, build_scene
-from sim.texture import fbm, lod_weight, octave, value3
+from sim.texture import dots2, fbm, lod_weight, octave, value3
 from sim.world import World
 
 logger = logging.getLogger(__name__)
@@ -202,6 +202,7 @@ MATERIALS: dict[int, Material] = {
     G.TREES: Material(((0.05, 0.07, 0.06), (0.11, 0.14, 0.10)), ((0.05, 0.03, 0.25, 0.35), (0.09, 0.06, 0.33, 0.45))),
 }
 GRASS = Material(((0.04, 0.09, 0.02), (0.20, 0.28, 0.08)), ((0.07, 0.05, 0.26, 0.36), (0.13, 0.11, 0.33, 0.42)))
+_STONE = np.array([0.36, 0.33, 0.29, 0.26, 0.29, 0.31, 0.33], np.float32)  # limestone pebbles
 DRY = Material(((0.25, 0.22, 0.12), (0.40, 0.35, 0.20)), ((0.20, 0.24, 0.30, 0.34), (0.28, 0.33, 0.38, 0.42)))
 CHLOROTIC = ((0.18, 0.20, 0.04), (0.16, 0.14, 0.28, 0.32))  # what a weak stock's leaves drift towards
 _CHLOROTIC = np.array(CHLOROTIC[0] + CHLOROTIC[1], np.float32)
@@ -268,7 +269,9 @@ class Renderer:
         d_cam = intrinsics.ray_directions()
         rays = np.empty((h * w, 6), np.float32)
         if row_poses is None:
-            rays[:, 3:] = d_cam @ pose.R_world_to_cam.astype(np.float32)
+            r = pose.R_world_to_cam.astype(np.float32)
+            for i in range(3):  # d_world = R^T d_cam, written out (numpy's small matmul is slow)
+                rays[:, 3 + i] = d_cam[:, 0] * r[0, i] + d_cam[:, 1] * r[1, i] + d_cam[:, 2] * r[2, i]
             rays[:, :3] = (pose.center - self.origin).astype(np.float32)
         else:
             if len(row_poses) != h:
@@ -402,15 +405,18 @@ class Renderer:
         grass_w = np.where(tyre, grass_w * 0.35, grass_w)
         grass_w = np.where(inside, grass_w, 1.0).astype(np.float32)
         soil = _lerp(MATERIALS[G.GROUND], np.clip(soil_t, 0, 1))
-        soil *= np.clip(1.0 + 1.3 * mid + 1.4 * fine, 0.3, 1.9)[None, :]
-        stones = np.flatnonzero(oct_[3] + 0.5 * oct_[4] > 0.2)
-        soil[:, stones] = soil[:, stones] * np.float32(1.5) + np.float32(0.04)
-        clods = np.flatnonzero(mid < -0.3)
-        soil[:, clods] *= np.float32(0.55)
+        soil *= np.clip(1.0 + 0.6 * mid + 1.1 * fine, 0.55, 1.5)[None, :]
+        # pebbles and clods: soft-edged blobs one to a few centimetres across
+        stone = np.maximum(dots2(p, 0.05, 83, density=0.4, radius=0.33, footprint=fp),
+                           dots2(p, 0.016, 84, density=0.45, radius=0.3, footprint=fp)) * np.float32(0.85)
+        soil += (_STONE[:, None] * (np.float32(0.8) + np.float32(0.8) * fine[None, :]) - soil) * stone[None, :]
+        soil *= (np.float32(1.0) - np.float32(0.25) * _smooth((-mid - 0.25) / 0.1))[None, :]
+        soil *= (np.float32(1.0) - np.float32(0.45) * dots2(p, 0.03, 85, density=0.35, radius=0.35,
+                                                             footprint=fp))[None, :]
         grass = _lerp(GRASS, np.clip(grass_t, 0, 1))
         dry_w = np.clip((octave(p, 0.35, 92, dims=2) + oct_[0] - 0.6) * 2.5, 0, 1).astype(np.float32)
         grass += (_lerp(DRY, np.clip(grass_t, 0, 1)) - grass) * dry_w[None, :]
-        grass *= np.clip(1.0 + 1.8 * mid + 2.0 * fine, 0.2, 2.0)[None, :]
+        grass *= np.clip(1.0 + 1.3 * mid + 1.5 * fine, 0.35, 1.6)[None, :]
         gw = grass_w * np.clip(0.55 + 1.2 * (grass_t - 0.5) + 1.2 * mid, 0, 1)
         grass -= soil
         grass *= gw[None, :]
@@ -430,9 +436,8 @@ class Renderer:
             # one shadow ray per hit (cheaper than gathering the lit ones), leaving from the lit side
             side = np.where(back, np.float32(-0.003), np.float32(0.003))
             rays = np.empty((len(ndl), 6), np.float32)
-            rays[:, :3] = h.face * side[:, None]
-            rays[:, :3] += h.p
-            rays[:, :3] += sun * np.float32(0.002)
+            for i in range(3):
+                rays[:, i] = h.face[:, i] * side + h.p[:, i] + sun[i] * np.float32(0.002)
             rays[:, 3:] = sun
             occ = self.scene.test_occlusions(self._o3c.Tensor(rays), nthreads=self.nthreads).numpy()
             lit &= ~occ
@@ -481,7 +486,17 @@ def _smooth(x: np.ndarray) -> np.ndarray:
     return x * x * (3 - 2 * x)
 
 
+def _srgb_lut(n: int = 8192) -> np.ndarray:
+    x = (np.arange(n) + 0.5) / n
+    s = np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055)
+    return np.round(s * 255.0).astype(np.uint8)
+
+
+_SRGB = _srgb_lut()
+
+
 def _srgb(lin: np.ndarray) -> np.ndarray:
-    x = np.clip(lin, 0.0, 1.0)
-    s = np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, np.float32(1 / 2.4)) - 0.055)
-    return (s * np.float32(255.0) + np.float32(0.5)).astype(np.uint8)
+    """Linear [0, 1] to 8-bit sRGB through a 13-bit table (a pow per pixel costs more than the shading)."""
+    idx = lin * np.float32(len(_SRGB))
+    np.clip(idx, 0, len(_SRGB) - 1, out=idx)
+    return _SRGB[idx.astype(np.int32)]

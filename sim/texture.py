@@ -89,14 +89,79 @@ def value3(x: np.ndarray, y: np.ndarray, z: np.ndarray, seed: int) -> np.ndarray
     return out
 
 
+def dots2(p: np.ndarray, cell_m: float, seed: int, *, density: float = 0.5, radius: float = 0.3,
+          edge: float = 0.08, footprint: np.ndarray | None = None) -> np.ndarray:
+    """Round dots (pebbles) in [0, 1]: at most one per ``cell_m`` square cell, present with ``density``, at a
+    hashed position, radius up to ``radius`` cells with soft ``edge``; evaluated from the four nearest cells.
+
+    With ``footprint`` (metres per pixel) dots under about a pixel fade out, as a lens averages them.
+    """
+    out = np.zeros(len(p), np.float32)
+    if footprint is not None:
+        # full while a dot's radius spans 1.5 pixels, gone at half a pixel
+        w = np.clip(np.float32(cell_m * radius) / np.maximum(footprint, np.float32(1e-6)) - np.float32(0.5), 0.0, 1.0)
+        live = np.flatnonzero(w > 0)
+        if len(live) < len(p):
+            if len(live):
+                out[live] = dots2(p[live], cell_m, seed, density=density, radius=radius, edge=edge) * w[live]
+            return out
+    x = p[:, 0].astype(np.float32) / np.float32(cell_m) + np.float32(0.37)
+    y = p[:, 1].astype(np.float32) / np.float32(cell_m) + np.float32(0.71)
+    fx, fy = np.floor(x), np.floor(y)
+    # the 2x2 block of cells nearest the point holds every dot that can reach it (radius < 0.5 cell)
+    sx = np.where(x - fx > 0.5, np.float32(1.0), np.float32(-1.0))
+    sy = np.where(y - fy > 0.5, np.float32(1.0), np.float32(-1.0))
+    s = np.uint32(seed & 0xFFFFFFFF)
+    for dx, dy in ((0.0, 0.0), (1.0, 0.0), (0.0, 1.0), (1.0, 1.0)):
+        cx = fx + sx * np.float32(dx) if dx else fx
+        cy = fy + sy * np.float32(dy) if dy else fy
+        h = _corner(cx.astype(np.int32).view(np.uint32) * _PX, cy.astype(np.int32).view(np.uint32) * _PY ^ s)
+        hb = h.astype(np.uint32)  # 24 hashed bits: presence/size, x and y offsets, 8 bits each
+        h1 = (hb & np.uint32(255)).astype(np.float32) * np.float32(1 / 256)
+        h2 = ((hb >> np.uint32(8)) & np.uint32(255)).astype(np.float32) * np.float32(1 / 256)
+        h3 = (hb >> np.uint32(16)).astype(np.float32) * np.float32(1 / 256)
+        dxp = x - (cx + np.float32(0.25) + np.float32(0.5) * h2)
+        dyp = y - (cy + np.float32(0.25) + np.float32(0.5) * h3)
+        r = np.float32(radius) * (np.float32(0.4) + np.float32(0.6) * h1 / np.float32(max(density, 1e-6)))
+        v = (r - np.sqrt(dxp * dxp + dyp * dyp)) * np.float32(1.0 / edge)
+        np.clip(v, 0.0, 1.0, out=v)
+        v[h1 >= np.float32(density)] = 0.0
+        np.maximum(out, v, out=out)
+    return out
+
+
+def _rotation(k: int) -> np.ndarray:
+    """A fixed rotation per octave: turned lattices hide the grid's axes and do not line up."""
+    a, b = 0.61 + 1.13 * k, 0.37 + 0.71 * k
+    rz = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+    rx = np.array([[1, 0, 0], [0, np.cos(b), -np.sin(b)], [0, np.sin(b), np.cos(b)]])
+    return (rz @ rx).astype(np.float32)
+
+
+_ROT2 = [np.array([[np.cos(0.61 + 1.13 * k), -np.sin(0.61 + 1.13 * k)],
+                   [np.sin(0.61 + 1.13 * k), np.cos(0.61 + 1.13 * k)]], np.float32) for k in range(12)]
+_ROT3 = [_rotation(k) for k in range(12)]
+
+
 def octave(p: np.ndarray, freq: float, seed: int, *, dims: int = 3,
            stretch: tuple[float, float, float] = (1.0, 1.0, 1.0), k: int = 0) -> np.ndarray:
     """One octave of value noise in [0, 1] at points ``p`` (N, 3), ``freq`` cycles per metre."""
     off = np.float32(k * 17.31 + 3.7)  # octaves are shifted so their lattices do not line up
     fx, fy, fz = (np.float32(freq * s) for s in stretch)
+    x, y, z = p[:, 0], p[:, 1], p[:, 2]
+    # (numpy's matmul is slow for (N, 3) x (3, 3): the rotations are written out)
     if dims == 2:
-        return value2(p[:, 0] * fx + off, p[:, 1] * fy + off, seed + 101 * k)
-    return value3(p[:, 0] * fx + off, p[:, 1] * fy + off, p[:, 2] * fz + off, seed + 101 * k)
+        r = _ROT2[k % 12] * np.float32(freq)
+        return value2(x * r[0, 0] + y * r[0, 1] + off, x * r[1, 0] + y * r[1, 1] + off, seed + 101 * k)
+    if stretch == (1.0, 1.0, 1.0):
+        r = _ROT3[k % 12] * np.float32(freq)
+        return value3(x * r[0, 0] + y * r[0, 1] + z * r[0, 2] + off, x * r[1, 0] + y * r[1, 1] + z * r[1, 2] + off,
+                      x * r[2, 0] + y * r[2, 1] + z * r[2, 2] + off, seed + 101 * k)
+    # anisotropic (bark fissures along z): stretch in the object's axes, then turn about z only
+    r = _ROT2[k % 12]
+    sx, sy = x * fx, y * fy
+    return value3(sx * r[0, 0] + sy * r[0, 1] + off, sx * r[1, 0] + sy * r[1, 1] + off, z * fz + off,
+                  seed + 101 * k)
 
 
 def lod_weight(footprint: np.ndarray, freq: float) -> np.ndarray:

@@ -49,6 +49,12 @@ def _json(path: Path):
     return json.loads(path.read_text())
 
 
+def _img(path: str | Path, flags: int = cv2.IMREAD_UNCHANGED) -> np.ndarray:
+    img = cv2.imread(str(path), flags)
+    assert img is not None, f"cannot read {path}"
+    return img
+
+
 def test_layout_is_exactly_the_contract(ref: Path) -> None:
     top = sorted(p.name for p in ref.iterdir())
     assert top == ["camera.json", "captures.json", "depth", "gnss.nmea", "ids", "images", "masks", "truth.json",
@@ -79,10 +85,10 @@ def test_layout_is_exactly_the_contract(ref: Path) -> None:
     assert truth["camera"] == camera and truth["row"] == "1" and truth["kind"] == "reference"
     assert [c["name"] for c in truth["cameras"]] == [c["rgb"] for c in captures]
     World.load(ref / truth["world"])
-    rgb = cv2.imread(str(ref / "images" / captures[0]["rgb"]))
+    rgb = _img(str(ref / "images" / captures[0]["rgb"]))
     assert rgb.shape == (H, W, 3)
     for b in BANDS:
-        band = cv2.imread(str(ref / "images" / captures[0]["bands"][b]), cv2.IMREAD_UNCHANGED)
+        band = _img(str(ref / "images" / captures[0]["bands"][b]), cv2.IMREAD_UNCHANGED)
         assert band.dtype == np.uint16 and band.shape == (H, W) and 4096 < np.median(band) < 60000
 
 
@@ -91,8 +97,8 @@ def test_ids_masks_and_visible_lists_agree(ref: Path) -> None:
     world = World.load(ref / "world.json")
     seen = set()
     for cam in truth["cameras"]:
-        ids = cv2.imread(str(ref / "ids" / f"{cam['name']}.png"), cv2.IMREAD_UNCHANGED)
-        mask = cv2.imread(str(ref / "masks" / f"{cam['name']}.png"), cv2.IMREAD_UNCHANGED)
+        ids = _img(str(ref / "ids" / f"{cam['name']}.png"), cv2.IMREAD_UNCHANGED)
+        mask = _img(str(ref / "masks" / f"{cam['name']}.png"), cv2.IMREAD_UNCHANGED)
         assert ids.dtype == np.uint16 and mask.dtype == np.uint8 and ids.shape == mask.shape == (H, W)
         assert np.array_equal(mask, np.where(ids > 0, 255, 0).astype(np.uint8))
         present = sorted(int(v) for v in np.unique(ids) if v)
@@ -141,8 +147,8 @@ def test_masks_project_exactly_onto_the_ground_truth_stocks(ref: Path) -> None:
     dist_ = np.array(dist)
     visible = hits = 0
     for cam in truth["cameras"]:
-        ids = cv2.imread(str(ref / "ids" / f"{cam['name']}.png"), cv2.IMREAD_UNCHANGED)
-        depth = cv2.imread(str(ref / "depth" / f"{cam['name']}.png"), cv2.IMREAD_UNCHANGED) / 1000.0
+        ids = _img(str(ref / "ids" / f"{cam['name']}.png"), cv2.IMREAD_UNCHANGED)
+        depth = _img(ref / "depth" / f"{cam['name']}.png").astype(np.float64) / 1000.0
         R, C = np.array(cam["R_world_to_cam"]), np.array(cam["center"])
         rvec, _ = cv2.Rodrigues(R)
         for stock in world.stocks:
@@ -154,7 +160,7 @@ def test_masks_project_exactly_onto_the_ground_truth_stocks(ref: Path) -> None:
             inside = (uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) & (uv[:, 1] < H)
             u, v, zz = uv[inside, 0], uv[inside, 1], ((pts - C) @ R[2])[inside]
             unoccluded = np.abs(depth[v, u] - zz) < 0.006
-            visible += int(unoccluded.sum())
+            visible += int(np.sum(unoccluded))
             hits += int((ids[v, u][unoccluded] == stock.id).sum())
         # converse: lift every id pixel with its depth; it must lie on its own stock's surface
         vs, us = np.nonzero(ids)
@@ -193,7 +199,8 @@ def test_gnss_log_is_10_hz_and_graded_by_kind(ref: Path, tgt: Path) -> None:
         parser = NmeaParser()
         fixes = parser.feed((acq / "gnss.nmea").read_bytes()) + parser.flush()
         assert parser.counts["checksum"] == 0 and parser.counts["malformed"] == 0
-        times = np.array([f.time.timestamp() for f in fixes])
+        times = np.array([f.time.timestamp() for f in fixes if f.time is not None])
+        assert len(times) == len(fixes)
         assert np.allclose(np.diff(times), 0.1, atol=1e-3)
         truth = _json(acq / "truth.json")
         start = dt.datetime.fromisoformat(truth["start"].replace("Z", "+00:00")).timestamp()
@@ -251,7 +258,8 @@ def test_live_source_serves_the_virtual_sequoia(world: World) -> None:
     files = source(0, plan.when(float(plan.times[2])))
     assert set(files) == {"RGB", *BANDS}
     assert files["RGB"][:2] == b"\xff\xd8" and files["NIR"][:4] == b"II*\x00"
-    assert cv2.imdecode(np.frombuffer(files["RGB"], np.uint8), cv2.IMREAD_COLOR).shape == (120, 160, 3)
+    rgb = cv2.imdecode(np.frombuffer(files["RGB"], np.uint8), cv2.IMREAD_COLOR)
+    assert rgb is not None and rgb.shape == (120, 160, 3)
 
 
 def test_cli_world_pass_preview(tmp_path: Path) -> None:
@@ -274,6 +282,6 @@ def test_cli_world_pass_preview(tmp_path: Path) -> None:
     pngs = sorted(p.name for p in (tmp_path / "prev").iterdir())
     assert [p.split("_", 1)[1] for p in pngs] == ["mask.png", "nir.png", "overlay.png", "rgb.png"]
     for p in (tmp_path / "prev").iterdir():
-        assert cv2.imread(str(p)).shape[:2] == (120, 160)
+        assert _img(str(p)).shape[:2] == (120, 160)
     res = runner.invoke(main, ["sim", "preview", str(tmp_path / "w"), "--out", str(tmp_path / "p2")])
     assert res.exit_code != 0 and "not a pass folder" in res.output

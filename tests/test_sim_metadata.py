@@ -38,7 +38,7 @@ def test_tiff_pixels_exif_gps_and_xmp_read_back() -> None:
     img = (np.arange(60 * 80, dtype=np.uint32).reshape(60, 80) * 13 % 65536).astype(np.uint16)
     data = encode_tiff(img, _band_meta())
     with tifffile.TiffFile(io.BytesIO(data)) as tf:
-        page = tf.pages[0]
+        page = tf.pages.first
         assert np.array_equal(page.asarray(), img)
         assert page.tags["Make"].value == "Parrot" and page.tags["Model"].value == "Sequoia"
         exif = page.tags["ExifTag"].value
