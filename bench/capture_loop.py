@@ -59,8 +59,9 @@ def main() -> None:
         drive_s = time.monotonic() - t0
         files_during = d.downloader.stats.files
         bytes_during = d.downloader.stats.bytes
-        d.stop_recording(force=False)
-        d.stop_recording(force=True) if d.sm.state.value == "finishing" else None
+        d.stop_recording()
+        if d.sm.state.value == "finishing":  # the files still on the camera are not this bench's business
+            d.stop_recording(force=True)
         caps = r.captures()
         lat = [x * 1e3 for x in d.latencies]
         late = [x * 1e3 for x in d.lateness]
@@ -77,7 +78,8 @@ def main() -> None:
             "files_downloaded_while_driving": files_during,
             "download_mb_s_while_driving": round(bytes_during / 1e6 / drive_s, 2),
             "download_yields": d.downloader.stats.yields,
-            "missed": d.status()["acquisition"] and 0, "usb_mbps": args.usb_mbps,
+            "missed_triggers": (d.last_acq or {}).get("missed_triggers"),
+            "failed_triggers": (d.last_acq or {}).get("failed_triggers"), "usb_mbps": args.usb_mbps,
             "rgb_mb": args.rgb_mb, "band_mb": args.band_mb, "chunk_kb": args.chunk_kb,
         }  # fmt: skip
         host = [(lt + p[1] + p[2]) * 1e3 for lt, p in zip(d.lateness, d.phases, strict=False)]
