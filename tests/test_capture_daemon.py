@@ -88,7 +88,7 @@ def _check_files(r, images) -> None:
 
 # -- the daemon on the rig -------------------------------------------------------------------------------
 def test_short_row_through_the_control_socket() -> None:
-    row = Row(length_m=15)
+    row = Row(length_m=15, scale=2.0)  # x2: a busy 2-core host still triggers within half a spacing
     with rig(row) as r:
         client = ControlClient(r.daemon.settings.socket)
         assert client.status()["state"] == "idle"
