@@ -112,15 +112,15 @@ class StateMachine:
             if new not in TRANSITIONS[self.state]:
                 raise TransitionError(f"no transition {self.state} -> {new}")
             tr = Transition(self.state, new, message, time.monotonic(), wall_now())
+            logger.info("state %s -> %s%s", tr.old, tr.new, f": {message}" if message else "")
+            if self.on_change is not None:
+                try:
+                    self.on_change(tr)  # queued before anyone can see the new state: events stay in order
+                except Exception:
+                    logger.exception("state change not recorded")
             self.state, self.message, self.since_mono = new, message, tr.at_mono
             self.history.append(tr)
             self._cond.notify_all()
-        logger.info("state %s -> %s%s", tr.old, tr.new, f": {message}" if message else "")
-        if self.on_change is not None:
-            try:
-                self.on_change(tr)
-            except Exception:
-                logger.exception("state change not recorded")
         return tr
 
     def wait_for(self, states: set[State], timeout: float | None = None) -> bool:

@@ -349,6 +349,9 @@ class Rig:
     camera_id: str
 
     def db(self) -> sqlite3.Connection:
+        """A read-only connection, after the daemon's queued writes are committed."""
+        if self.daemon.logbook is not None and not self.daemon._closed:
+            self.daemon.logbook.flush(30)
         conn = sqlite3.connect(f"file:{self.tmp / 'logbook.sqlite'}?mode=ro", uri=True, timeout=30)
         conn.row_factory = sqlite3.Row
         return conn
