@@ -111,6 +111,29 @@ def test_ids_masks_and_visible_lists_agree(ref: Path) -> None:
     assert set(truth["stocks_in_row"]) == row_ids
 
 
+def test_consecutive_frames_overlap_over_70_percent_at_the_row(ref: Path) -> None:
+    truth = _json(ref / "truth.json")
+    world = World.load(ref / "world.json")
+    row = world.row("1")
+    fx, fy, cx, cy, *dist = _json(ref / "camera.json")["params"]
+    K = np.array([[fx, 0, cx - 0.5], [0, fy, cy - 0.5], [0, 0, 1.0]])
+    a, h = np.meshgrid(np.linspace(-3, row.length + 3, 400), np.linspace(0.1, 1.2, 12))
+    xy = row.start + a.ravel()[:, None] * row.direction
+    pts = np.c_[xy, world.ground_height(xy[:, 0], xy[:, 1]) + h.ravel()]  # the plane of the stocks
+
+    def seen(cam: dict) -> np.ndarray:
+        R, C = np.array(cam["R_world_to_cam"]), np.array(cam["center"])
+        rvec, _ = cv2.Rodrigues(R)
+        uv, _ = cv2.projectPoints(pts - C, rvec, np.zeros(3), K, np.array(dist))
+        uv = uv.reshape(-1, 2)
+        return ((pts - C) @ R[2] > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) & (uv[:, 1] < H)
+
+    cams = truth["cameras"]
+    for c0, c1 in zip(cams[:-1], cams[1:], strict=True):
+        s0, s1 = seen(c0), seen(c1)
+        assert (s0 & s1).sum() / s0.sum() > 0.7
+
+
 def _surface_points(stock, centre: np.ndarray, world: World) -> np.ndarray:
     """Points on the woody surface facing the camera, above the ground, along every skeleton segment."""
     pts = []
