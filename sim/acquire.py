@@ -64,6 +64,9 @@ Pass folder layout (a contract: other stages read it)
 ``ACQ_DIR/ids/<RGB file name>.png``
     16-bit grey PNG, same size: 0 = no stock, otherwise **the stock id itself** (ids are >= 1 and < 65535;
     no offset), the stock of ``world.json`` that the pixel sees. ``mask = 255 * (ids > 0)``.
+    Masks and ids hold every stock in view, also those of the rows behind the imaged one (seen through the
+    gaps, 2-9 m away); ``truth.json`` ``stocks_in_row`` (or each stock's ``row`` in ``world.json``) tells
+    which belong to the imaged row.
 
 ``ACQ_DIR/depth/<RGB file name>.png``  (only with ``PassOptions.write_depth``)
     16-bit grey PNG, same size: z of the surface seen, in the camera frame (along the optical axis), in
