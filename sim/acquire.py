@@ -666,5 +666,10 @@ def _clear(out_dir: Path) -> None:
         (out_dir / name).unlink(missing_ok=True)
 
 
+# public names for what ``sim.scenario`` reuses (the private ones stay for it)
+irradiance_records = _irradiance_list
+truth_document = _truth
+
 __all__ = ["KINDS", "AcquireError", "LiveSource", "PassOptions", "PassPlan", "WorldError", "make_renderer",
-           "nmea_log", "plan_pass", "render_capture", "render_pass", "write_preview"]
+           "irradiance_records", "nmea_log", "plan_pass", "render_capture", "render_pass", "truth_document",
+           "write_preview"]
