@@ -1,7 +1,8 @@
 """When to trigger the camera: a pure policy over the GNSS track and the monotonic clock.
 
 Rules, in order:
-- Distance: a capture every ``spacing_m`` metres travelled along the track. Between fixes (10 Hz at best,
+- Distance: a capture every ``spacing_m`` metres travelled along the track (the receiver's speed
+  integrated over time where it reports one, else the distance between fixes). Between fixes (10 Hz at best,
   15 cm apart at 1.5 m/s) the distance is dead-reckoned from the last fix's speed, so the trigger falls at
   the right place, not at the next fix after it. Trigger positions lie on a grid (start + k * spacing): a
   trigger that fired late (a busy host, a slow capture) does not push the later ones, so the count over a
@@ -153,7 +154,9 @@ class TriggerPolicy:
             else:
                 moving = speed >= self.standstill_mps
             if moving:
-                self._s += step
+                # the receiver's Doppler speed is far steadier than its position differences (a metric
+                # receiver's positions jitter by centimetres to decimetres per epoch): integrate it
+                self._s += speed * dt if p.speed_mps is not None and dt <= self.fix_timeout_s else step
             self._v = speed
         self._last = p
         self._window.append(p)

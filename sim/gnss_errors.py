@@ -126,7 +126,7 @@ def metric(
     walk: float = 1.0,
     *,
     walk_tau_s: float = 120.0,
-    noise_m: float = 0.3,
+    noise_m: float = 0.05,
     dgps: bool = False,
     dropouts: Sequence[tuple[float, float]] = (),
 ) -> ErrorModel:

@@ -196,3 +196,11 @@ def test_late_triggers_do_not_accumulate() -> None:
     policy.fired(0.8, late)  # 30 cm late
     assert policy.poll(1.25) is None  # not 1.0: the grid restarted at 0.8 m
     assert policy.poll(1.3) is not None
+
+
+def test_metric_position_jitter_does_not_add_distance() -> None:
+    """A metric receiver's positions jitter by decimetres per epoch; its Doppler speed does not. At
+    0.3 m/s, 30 cm of white noise summed as travel would trigger several times too often."""
+    policy = TriggerPolicy(spacing_m=0.5, min_interval_s=0.1, fallback_interval_s=1.0, standstill_mps=0.05)
+    fired = drive(policy, straight(0.3), 60.0, noise_m=0.3)
+    assert abs(len(fired) - 0.3 * 60.0 / 0.5) <= 1

@@ -80,7 +80,8 @@ def run(opts: DemoOptions, say: Say = print) -> DemoResult:
     say(f"the CPU renderer takes {render_s:.1f} s per capture at {opts.width}x{opts.height}")
 
     config = out / "vinemap.toml"
-    env = {**os.environ, "VINEMAP_CONFIG": str(config), "PYTHONUNBUFFERED": "1"}
+    os.environ["VINEMAP_CONFIG"] = str(config)  # this process's worker reads the demo's config too
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     scenarios = {}
     for kind, world_path in (("reference", ref_world), ("target", tgt_world)):
         t0 = time.monotonic()
