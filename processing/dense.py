@@ -2,17 +2,18 @@
 
 For each pair of neighbouring posed images (driving order) at ``settings.dense_image_size``:
 
-1. a prior depth per stock of the first image (each connected part of its mask takes the median depth of
-   the sparse SfM points inside it; stocks without any take the row's depth) gives, per pixel, where that
-   pixel should fall in the second image; the second image is warped there, so the optical flow left to
-   find is small (a 0.5 m step at 1 m from the row is a 200-px disparity at 640 px);
+1. a prior plane for the stocks: the vertical plane of the nearest row (from the sparse SfM points on
+   stock pixels; else a fronto-parallel plane at their median depth); the second image is warped onto the
+   first by that plane's homography, so the optical flow left to find is small (a 0.5 m step at 1.5 m
+   from the row is a 170-px disparity at 640 px) and the row behind, 2.2 m further, is not matched;
 2. DIS optical flow both ways (OpenCV), on the whole image, read at the first image's stock pixels;
 3. checks: forward-backward (< ``FB_PX``), same-stock (the flow lands on a stock pixel of the second
    image's mask), epipolar (< ``EPI_PX`` from the line of the known poses);
 4. midpoint triangulation, kept if in front of both cameras, reprojecting within ``REPROJ_PX`` and with a
    triangulation angle of at least ``MIN_ANGLE_DEG``;
 5. multi-view consistency: the point's depth must agree (within ``MV_REL`` of the depth) with the depth
-   map that the next pair (or the previous one) gives for a view they share: a third view agrees.
+   map another pair gives in one of the views k-1..k+2: a third view agrees (two-view points have 0.6 %
+   outliers beyond 5 cm; confirmed ones 0.02 %).
 
 Without masks (``ctx.all_pixels``) every pixel is used (any photo set). Points are in the local frame of
 the georef stage; ``dense/points.ply`` holds them in the geo CRS (double), with the source view per point.
@@ -39,9 +40,9 @@ from processing.threads import limit_blas
 
 logger = logging.getLogger(__name__)
 
-FB_PX = 0.75
-EPI_PX = 1.0
-REPROJ_PX = 1.0
+FB_PX = 1.0  # 0.75 / 1 / 1 px lose 7 % of the stock surface and no outliers (the third view removes them)
+EPI_PX = 1.5
+REPROJ_PX = 1.5
 MV_REL = 0.01  # depth agreement with a third view, relative to the depth
 MV_MIN_M = 0.005
 MIN_ANGLE_DEG = 1.5
@@ -84,14 +85,14 @@ class Frame:
     gray: np.ndarray
     color: np.ndarray
     mask: np.ndarray  # bool
-    prior: np.ndarray  # (h, w) float32 prior depth
+    plane: tuple[np.ndarray, float]  # prior plane in this camera's frame: n . X_cam = d
 
 
 @dataclass
 class PairFlow:
     a: int  # index of the first view
     b: int
-    warp: np.ndarray  # (h, w, 2) float32: pixel of b where each pixel of a falls at its prior depth
+    H: np.ndarray  # 3x3: pixel of a -> pixel of b on the prior plane
     fwd: np.ndarray  # (h, w, 2) flow from a to b warped onto a
     bwd: np.ndarray  # (h, w, 2) flow from warped b back to a
 
@@ -222,29 +223,50 @@ def row_plane(views: list[View], masks: Path | None) -> tuple[np.ndarray, float]
     return n, float(n @ C.mean(axis=0) + d)
 
 
-def prior_depth(view: View, mask: np.ndarray, plane: tuple[np.ndarray, float] | None) -> np.ndarray:
-    """Per-pixel prior depth: on the row's plane where there is one, else the median depth of the view's
-    sparse points inside its mask (a fronto-parallel plane)."""
+def prior_plane(view: View, mask: np.ndarray, plane: tuple[np.ndarray, float] | None) -> tuple[np.ndarray, float]:
+    """The prior plane in the camera frame (``n . X_cam = d``): the row's plane where there is one, else
+    fronto-parallel at the median depth of the view's sparse points inside its mask."""
     h, w = mask.shape
     sp = view.sparse
+    if plane is not None:
+        n, delta = plane
+        n_cam = view.R @ n
+        return n_cam, float(delta + n_cam @ view.t)
     if len(sp):
         ui = np.clip(np.round(sp[:, :2]).astype(int), 0, [w - 1, h - 1])
         z_in = sp[mask[ui[:, 1], ui[:, 0]], 2]
-        default = float(np.median(z_in)) if len(z_in) >= 5 else float(np.median(sp[:, 2]))
+        depth = float(np.median(z_in)) if len(z_in) >= 5 else float(np.median(sp[:, 2]))
     else:
-        default = 2.0
-    if plane is None:
-        return np.full((h, w), default, np.float32)
-    n, delta = plane
-    n_cam = view.R @ n
-    d_cam = delta + n_cam @ view.t
-    ys, xs = np.mgrid[0:h, 0:w]
-    rays = _rows(np.stack([xs, ys, np.ones_like(xs)], -1).reshape(-1, 3).astype(np.float64), np.linalg.inv(view.K))
-    den = _rows(rays, n_cam[None, :])[:, 0]
+        depth = 2.0
+    return np.array([0.0, 0.0, 1.0]), depth
+
+
+def prior_depth(view: View, mask: np.ndarray, plane: tuple[np.ndarray, float] | None) -> np.ndarray:
+    """Per-pixel depth of the prior plane (non-positive or far depths clipped to ``MAX_DEPTH_M``)."""
+    h, w = mask.shape
+    n_cam, d = prior_plane(view, mask, plane)
+    Ki = np.linalg.inv(view.K)
+    cx = Ki[0, 0] * np.arange(w) + Ki[0, 2]  # rays (x, y, 1) of the pixel centres
+    cy = Ki[1, 1] * np.arange(h) + Ki[1, 2]
+    den = n_cam[0] * cx[None, :] + n_cam[1] * cy[:, None] + n_cam[2]
     with np.errstate(divide="ignore", invalid="ignore"):
-        z = d_cam / den
-    z[~np.isfinite(z) | (z <= 0.05) | (z > MAX_DEPTH_M)] = default
-    return z.reshape(h, w).astype(np.float32)
+        z = d / den
+    return np.where((z > 0.05) & (z < MAX_DEPTH_M), z, MAX_DEPTH_M).astype(np.float32)
+
+
+_MAPS: dict[tuple[Any, ...], tuple[np.ndarray, np.ndarray]] = {}
+
+
+def _undistort_maps(view: View) -> tuple[np.ndarray, np.ndarray]:
+    """cv2.remap maps that undistort a view's image onto its pinhole K (computed once per camera)."""
+    import cv2
+
+    key = (view.size, tuple(np.round(view.K.ravel(), 6)), tuple(np.round(view.dist, 9)))
+    if key not in _MAPS:
+        if len(_MAPS) > 4:
+            _MAPS.clear()
+        _MAPS[key] = cv2.initUndistortRectifyMap(view.K, view.dist, None, view.K, view.size, cv2.CV_32FC1)
+    return _MAPS[key]
 
 
 def load_frame(view: View, images: Path, masks: Path | None, plane: tuple[np.ndarray, float] | None = None) -> Frame:
@@ -256,8 +278,9 @@ def load_frame(view: View, images: Path, masks: Path | None, plane: tuple[np.nda
         raise DenseError(f"cannot read image {path}")
     if (img.shape[1], img.shape[0]) != view.size:
         img = cv2.resize(img, view.size, interpolation=cv2.INTER_AREA)
-    if np.any(view.dist):
-        img = cv2.undistort(img, view.K, view.dist)
+    maps = _undistort_maps(view) if np.any(view.dist) else None
+    if maps is not None:
+        img = cv2.remap(img, maps[0], maps[1], cv2.INTER_LINEAR)
     gray = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
     if masks is None:
         mask = np.ones(gray.shape, bool)
@@ -269,10 +292,10 @@ def load_frame(view: View, images: Path, masks: Path | None, plane: tuple[np.nda
         else:
             if (m.shape[1], m.shape[0]) != view.size:
                 m = cv2.resize(m, view.size, interpolation=cv2.INTER_NEAREST)
-            if np.any(view.dist):
-                m = cv2.undistort(m, view.K, view.dist)
+            if maps is not None:
+                m = cv2.remap(m, maps[0], maps[1], cv2.INTER_NEAREST)
             mask = m > 127
-    return Frame(view, gray, img, mask, prior_depth(view, mask, plane))
+    return Frame(view, gray, img, mask, prior_plane(view, mask, plane))
 
 
 # -- geometry ---------------------------------------------------------------------------------------------
@@ -309,31 +332,78 @@ def triangulate_midpoint(a: View, b: View, xa: np.ndarray, xb: np.ndarray) -> tu
     return X, ang
 
 
-def prior_warp(fa: Frame, b: View) -> np.ndarray:
-    """(h, w, 2) float32: where each pixel of a lands in b at its prior depth."""
-    h, w = fa.mask.shape
-    ys, xs = np.mgrid[0:h, 0:w]
-    xy = np.column_stack([xs.ravel(), ys.ravel()]).astype(np.float64)
-    X = fa.view.backproject(xy, fa.prior.ravel().astype(np.float64))
-    uv, _ = b.project(X)
-    return uv.reshape(h, w, 2).astype(np.float32)
+def plane_homography(fa: Frame, b: View) -> np.ndarray:
+    """Pixel of a -> pixel of b for points on a's prior plane: ``K_b (R + t n^T / d) K_a^-1``."""
+    n, d = fa.plane
+    R = b.R @ fa.view.R.T
+    t = b.t - R @ fa.view.t
+    H = b.K @ (R + np.outer(t, n) / max(d, 0.05)) @ np.linalg.inv(fa.view.K)
+    return H / H[2, 2]
+
+
+def _apply_h(H: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    q = _rows(np.column_stack([xy, np.ones(len(xy))]), H)
+    return q[:, :2] / q[:, 2:3]
+
+
+def flow_boxes(mask: np.ndarray, margin: int = 24, min_side: int = 48) -> list[tuple[int, int, int, int]]:
+    """Boxes (x0, y0, x1, y1) around the stock pixels, overlapping ones merged: the flow is computed in
+    them only (stocks cover ~4 % of a frame here; the whole frame costs 2-3x as much)."""
+    import cv2
+
+    h, w = mask.shape
+    if not mask.any():
+        return []
+    grown = cv2.dilate(mask.astype(np.uint8), np.ones((2 * margin + 1, 2 * margin + 1), np.uint8))
+    n, _, stats, _ = cv2.connectedComponentsWithStats(grown, connectivity=8)
+    boxes = [[int(x), int(y), int(x + bw), int(y + bh)] for x, y, bw, bh, _ in stats[1:n]]
+    merged = True
+    while merged:  # merge boxes that overlap
+        merged = False
+        out: list[list[int]] = []
+        for bx in boxes:
+            for o in out:
+                if bx[0] < o[2] and o[0] < bx[2] and bx[1] < o[3] and o[1] < bx[3]:
+                    o[:] = [min(o[0], bx[0]), min(o[1], bx[1]), max(o[2], bx[2]), max(o[3], bx[3])]
+                    merged = True
+                    break
+            else:
+                out.append(bx)
+        boxes = out
+    result = []
+    for x0, y0, x1, y1 in boxes:
+        if x1 - x0 < min_side:
+            x0, x1 = max(0, (x0 + x1) // 2 - min_side // 2), min(w, (x0 + x1) // 2 + min_side // 2)
+        if y1 - y0 < min_side:
+            y0, y1 = max(0, (y0 + y1) // 2 - min_side // 2), min(h, (y0 + y1) // 2 + min_side // 2)
+        result.append((x0, y0, x1, y1))
+    return result
 
 
 # -- flow -------------------------------------------------------------------------------------------------
 def pair_flow(fa: Frame, fb: Frame, ia: int, ib: int, preset: int | None = None) -> PairFlow:
+    """b warped onto a by the prior plane's homography, DIS flows both ways in the boxes around a's stock
+    pixels."""
     import cv2
 
-    warp = prior_warp(fa, fb.view)
-    warped = cv2.remap(fb.gray, warp[..., 0], warp[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    # background (ground, leaves) at another depth would drag the flow of thin trunks with it: grey it out
-    mb = cv2.remap(fb.mask.astype(np.uint8), warp[..., 0], warp[..., 1], cv2.INTER_NEAREST) > 0
-    a = np.where(fa.mask, fa.gray, 128).astype(np.uint8)
-    b = np.where(mb, warped, 128).astype(np.uint8)
+    h, w = fa.mask.shape
+    H = plane_homography(fa, fb.view)
+    flags = cv2.WARP_INVERSE_MAP  # dst(x) = src(H x)
+    warped = cv2.warpPerspective(fb.gray, H, (w, h), flags=cv2.INTER_LINEAR | flags, borderMode=cv2.BORDER_REPLICATE)
+    # background (ground, leaves) at another depth would drag the flow of thin trunks along: grey it out
+    mb = cv2.warpPerspective(fb.mask.astype(np.uint8), H, (w, h), flags=cv2.INTER_NEAREST | flags) > 0
+    a_img = np.where(fa.mask, fa.gray, 128).astype(np.uint8)
+    b_img = np.where(mb, warped, 128).astype(np.uint8)
+    fwd = np.zeros((h, w, 2), np.float32)
+    bwd = np.zeros((h, w, 2), np.float32)
     dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM if preset is None else preset)  # type: ignore[attr-defined]
     dis.setFinestScale(0)  # the preset stops at half resolution: measured 10 -> 7 mm median error
-    fwd = dis.calc(a, b, None)
-    bwd = dis.calc(b, a, None)
-    return PairFlow(ia, ib, warp, fwd, bwd)
+    boxes = flow_boxes(fa.mask) if not fa.mask.all() else [(0, 0, w, h)]
+    for x0, y0, x1, y1 in boxes:
+        a, b = np.ascontiguousarray(a_img[y0:y1, x0:x1]), np.ascontiguousarray(b_img[y0:y1, x0:x1])
+        fwd[y0:y1, x0:x1] = dis.calc(a, b, None)
+        bwd[y0:y1, x0:x1] = dis.calc(b, a, None)
+    return PairFlow(ia, ib, H, fwd, bwd)
 
 
 def _raster(xy: np.ndarray, z: np.ndarray, size: tuple[int, int]) -> np.ndarray:
@@ -354,7 +424,7 @@ def pair_points(fa: Frame, fb: Frame, flow: PairFlow, stride: int = 1) -> PairPo
     y = xa + f
     g = _sample(flow.bwd, y)
     ok = np.hypot(*(f + g).T) < FB_PX if len(xa) else np.zeros(0, bool)
-    xb = _sample(flow.warp, y)
+    xb = _apply_h(flow.H, y)
     w, h = fb.view.size
     ok &= (xb[:, 0] >= 0) & (xb[:, 0] <= w - 1) & (xb[:, 1] >= 0) & (xb[:, 1] <= h - 1)
     xi = np.clip(np.round(xb).astype(int), 0, [w - 1, h - 1])
@@ -382,14 +452,22 @@ def _agrees(depth_map: np.ndarray, xy: np.ndarray, z: np.ndarray) -> np.ndarray:
         return np.abs(d - z) < np.maximum(MV_REL * z, MV_MIN_M)
 
 
-def consistent(pp: PairPoints, before: PairPoints | None, after: PairPoints | None) -> np.ndarray:
-    """Points of ``pp`` whose depth a third view confirms: the next pair's depth map of b (its first
-    view), or the previous pair's depth map of a (its second view)."""
+def consistent(pairs: dict[int, PairPoints], k: int, views: list[View]) -> np.ndarray:
+    """Points of pair ``k`` (views k, k+1) whose depth another pair's depth map confirms, in views k-1..k+2:
+    a third view agrees. ``pairs`` maps a pair's first view index to its points (neighbours of k)."""
+    pp = pairs[k]
     ok = np.zeros(len(pp.X), bool)
-    if after is not None:
-        ok |= _agrees(after.depth_a, pp.xb, pp.zb)
-    if before is not None:
-        ok |= _agrees(before.depth_b, pp.xa, pp.za)
+    if k - 1 in pairs:  # view k, seen by pair (k-1, k) as its second view
+        ok |= _agrees(pairs[k - 1].depth_b, pp.xa, pp.za)
+    if k + 1 in pairs:  # view k+1, first view of pair (k+1, k+2)
+        ok |= _agrees(pairs[k + 1].depth_a, pp.xb, pp.zb)
+    for view, maps in ((k - 1, [(k - 1, "depth_a"), (k - 2, "depth_b")]), (k + 2, [(k + 1, "depth_b"), (k + 2, "depth_a")])):
+        got = [getattr(pairs[j], attr) for j, attr in maps if j in pairs]
+        if not got or not 0 <= view < len(views):
+            continue
+        uv, z = views[view].project(pp.X)
+        for m in got:
+            ok |= _agrees(m, uv, z)
     return ok
 
 
@@ -454,22 +532,25 @@ def _densify(views: list[View], images: Path, masks: Path | None, *, threads: in
 
     pts, vidx, cols = [], [], []
 
-    def emit(pp: PairPoints, before: PairPoints | None, after: PairPoints | None) -> None:
-        ok = consistent(pp, before, after) if (before or after) else np.ones(len(pp.X), bool)
+    def emit(window: dict[int, PairPoints], k: int) -> None:
+        pp = window[k]
+        ok = consistent(window, k, views) if len(window) > 1 else np.ones(len(pp.X), bool)
         pts.append(pp.X[ok])
         vidx.append(np.full(int(ok.sum()), pp.a, np.int32))
         cols.append(pp.rgb[ok])
         if progress:
             progress(len(pts) / (n - 1), f"pair {len(pts)}/{n - 1}: {int(ok.sum())} points")
 
-    prev: PairPoints | None = None
-    cur: PairPoints | None = None
-    for nxt in pairs():  # each pair is kept once its successor is known (a third view to agree)
-        if cur is not None:
-            emit(cur, prev, nxt)
-        prev, cur = cur, nxt
-    if cur is not None:
-        emit(cur, prev, None)
+    # each pair is kept once the two after it are known: views k-1..k+2 may confirm its points
+    window: dict[int, PairPoints] = {}
+    for pp in pairs():
+        window[pp.a] = pp
+        if pp.a - 2 >= 0:
+            emit(window, pp.a - 2)
+            window.pop(pp.a - 4, None)
+    for k in sorted(window):
+        if k > max(window) - 2 or max(window) < 2:
+            emit(window, k)
     seconds["total"] = time.perf_counter() - t0
     P = np.concatenate(pts) if pts else np.zeros((0, 3))
     V = np.concatenate(vidx) if vidx else np.zeros(0, np.int32)
@@ -488,7 +569,7 @@ def run(ctx: StageContext) -> Path:
     names = [c["name"] for c in cams["cameras"] if c["registered"]]
     names = _driving_order(names, cams)
     masks = resolve_masks(ctx)
-    long_side = int(getattr(ctx.settings, "dense_image_size", 640))
+    long_side = int(getattr(ctx.settings, "dense_image_size", 800))
     views = make_views(rec, names, long_side)
     res = densify(views, ctx.images(), masks, threads=int(getattr(ctx.settings, "threads", 2)), progress=ctx.report)
     frame = LocalFrame.from_json(cams) if cams.get("georeferenced") else None

@@ -320,6 +320,7 @@ class NmeaFix:
     sigma_lat_m: float | None = None
     sigma_lon_m: float | None = None
     sigma_alt_m: float | None = None
+    speed_mps: float | None = None  # speed over ground (RMC, else VTG): Doppler, unaffected by position walk
 
 
 @dataclass
@@ -373,9 +374,14 @@ def read_nmea(path: Path, date: dt.date | None = None) -> NmeaLog:
                 ep["sig"] = tuple(
                     _opt_float(v) for v in (msg.std_dev_latitude, msg.std_dev_longitude, msg.std_dev_altitude)
                 )
-            elif kind == "RMC" and getattr(msg, "datestamp", None):
-                current_date = msg.datestamp
-                ep["date"] = msg.datestamp
+            elif kind == "RMC":
+                if getattr(msg, "datestamp", None):
+                    current_date = msg.datestamp
+                    ep["date"] = msg.datestamp
+                if getattr(msg, "spd_over_grnd", None) not in (None, "") and msg.status == "A":
+                    ep["speed"] = float(msg.spd_over_grnd) * 1852.0 / 3600.0
+            elif kind == "VTG" and "speed" not in ep and getattr(msg, "spd_over_grnd_kmph", None) not in (None, ""):
+                ep["speed_vtg"] = float(msg.spd_over_grnd_kmph) / 3.6
         except (ValueError, TypeError) as err:
             counts["bad"] = counts.get("bad", 0) + 1
             logger.debug("skipping %s: %s", line, err)
@@ -390,7 +396,7 @@ def read_nmea(path: Path, date: dt.date | None = None) -> NmeaLog:
         when = dt.datetime.combine(ep["date"], ts.replace(tzinfo=None), tzinfo=dt.UTC)
         lat, lon, alt, q = ep["pos"]
         s = ep.get("sig", (None, None, None))
-        fixes.append(NmeaFix(when, lat, lon, alt, q, *s))
+        fixes.append(NmeaFix(when, lat, lon, alt, q, s[0], s[1], s[2], speed_mps=ep.get("speed", ep.get("speed_vtg"))))
     fixes.sort(key=lambda f: f.time)
     return NmeaLog(fixes, counts)
 
@@ -446,6 +452,26 @@ def interpolate_fixes(
         h1, v1 = fix_sigmas(fixes[k])
         out.append(((1.0 - a) * xyz[k - 1] + a * xyz[k], max(h0, h1), max(v0, v1)))
     return out
+
+
+def travelled(fixes: Sequence[NmeaFix], t0: dt.datetime, t1: dt.datetime, *, max_gap_s: float = 2.0) -> float | None:
+    """Distance travelled between ``t0`` and ``t1`` by integrating the receiver's speed over ground
+    (trapezoids; short gaps bridged linearly); None when speeds are missing or a gap is longer than
+    ``max_gap_s``. A Doppler speed does not wander with the position error, so this sets the metric scale
+    of a row better than metre-grade positions do (1.3 % scale error measured from positions on a metric
+    pass)."""
+    a, b = t0.timestamp(), t1.timestamp()
+    pts = [(f.time.timestamp(), f.speed_mps) for f in fixes if f.speed_mps is not None]
+    if b <= a or len(pts) < 2 or pts[0][0] > a or pts[-1][0] < b:
+        return None
+    ts = np.array([p[0] for p in pts])
+    vs = np.array([p[1] for p in pts], float)
+    inner = (ts > a) & (ts < b)
+    grid = np.concatenate([[a], ts[inner], [b]])
+    if np.max(np.diff(grid)) > max_gap_s:
+        return None
+    v = np.interp(grid, ts, vs)
+    return float(np.sum(0.5 * (v[1:] + v[:-1]) * np.diff(grid)))
 
 
 def geo_from_acquisition(acq_dir: Path, *, max_gap_s: float = 1.0) -> GeoFile:

@@ -29,7 +29,7 @@ import math
 import re
 import shutil
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -40,6 +40,10 @@ from processing.geo import GcpFile, LocalFrame, read_gcp, read_geo, transform
 from processing.sfm import Prior, priors_from_geo, read_frame, read_model, resolve_geo
 
 logger = logging.getLogger(__name__)
+
+
+STANDSTILL_MPS = 0.05  # a speed below this is the noise of a standing receiver: counted as 0
+TRAVEL_REL_SIGMA = 0.003  # relative accuracy assumed for the distance integrated from GNSS speed
 
 
 class GeorefError(StageError):
@@ -224,8 +228,19 @@ class Observation:
     name: str
 
 
-def fit_levelled(obs: list[Observation], up_model: np.ndarray, *, level_sigma_deg: float = 2.0) -> tuple[Similarity, dict[str, Any]]:
-    """Robust similarity with a levelled attitude: see the module doc."""
+@dataclass
+class Travel:
+    """The distance the camera travelled along its path (integrated GNSS speed) between the first and last
+    of ``centres`` (model coordinates, capture order)."""
+
+    centres: np.ndarray
+    distance_m: float
+    sigma_m: float
+
+
+def fit_levelled(obs: list[Observation], up_model: np.ndarray, *, level_sigma_deg: float = 2.0, travel: Travel | None = None) -> tuple[Similarity, dict[str, Any]]:
+    """Robust similarity with a levelled attitude: see the module doc. ``travel`` adds the scale that the
+    travelled distance gives (the horizontal length of the camera path must match it)."""
     from scipy.optimize import least_squares
 
     if len(obs) < 2:
@@ -253,11 +268,25 @@ def fit_levelled(obs: list[Observation], up_model: np.ndarray, *, level_sigma_de
     def unpack(p: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
         return math.exp(p[0]), _rotvec(np.array([p[2], p[3], 0.0])) @ _rz(p[1]), p[4:7]
 
+    steps = np.diff(travel.centres @ Rl.T, axis=0) if travel is not None else None
+
+    def path_length(s: float, R: np.ndarray) -> float:
+        assert steps is not None
+        return float(s * np.linalg.norm((steps @ R.T)[:, :2], axis=1).sum())
+
     def residuals(p: np.ndarray) -> np.ndarray:
         s, R, t = unpack(p)
         r = ((s * M @ R.T + t) - W) / sig
-        return np.concatenate([r.ravel(), [p[2] / lvl, p[3] / lvl]])
+        extra = [p[2] / lvl, p[3] / lvl]
+        if travel is not None:
+            extra.append((path_length(s, R) - travel.distance_m) / travel.sigma_m)
+        return np.concatenate([r.ravel(), extra])
 
+    if travel is not None and steps is not None:  # start from the travelled scale: positions may be metres off
+        length0 = np.linalg.norm(steps[:, :2], axis=1).sum()
+        if length0 > 0:
+            s0 = travel.distance_m / length0
+            t0 = (W - s0 * M @ Rz0.T).mean(axis=0)
     p0 = np.array([math.log(s0), theta0, 0.0, 0.0, *t0])
     sol = least_squares(residuals, p0, loss="soft_l1", f_scale=3.0, method="trf", x_scale="jac", max_nfev=200)
     s, R, t = unpack(sol.x)
@@ -271,6 +300,9 @@ def fit_levelled(obs: list[Observation], up_model: np.ndarray, *, level_sigma_de
         "residual_v_median_m": float(np.median(np.abs(res[:, 2]))),
         "observations": {k: sum(1 for o in obs if o.kind == k) for k in ("camera", "gcp")},
     }
+    if travel is not None:
+        info["travelled_m"] = travel.distance_m
+        info["path_m"] = path_length(s, R)
     return sim, info
 
 
@@ -330,6 +362,32 @@ def _opencv_dist(cam: Any) -> np.ndarray:
     return np.zeros(4)
 
 
+def travel_of(ctx: StageContext, rec: Any, summary: dict[str, Any]) -> Travel | None:
+    """The registered cameras' path and the distance the receiver's speed says it covered (acquisitions
+    with gnss.nmea and captures.json only); None where that cannot be had."""
+    from processing.geo import parse_time, read_captures, read_nmea, travelled
+
+    caps_path, nmea = ctx.acq_dir / "captures.json", ctx.acq_dir / "gnss.nmea"
+    if ctx.images_dir is not None or not caps_path.is_file() or not nmea.is_file():
+        return None
+    try:
+        caps = read_captures(caps_path)
+        log = read_nmea(nmea, date=parse_time(caps[0]["time"]).date())
+    except StageError as err:
+        logger.warning("georef: no travelled distance: %s", err)
+        return None
+    centres = camera_centres(rec)
+    order = [(parse_time(c["time"]), c["rgb"]) for c in caps if c["rgb"] in centres]
+    if len(order) < 3:
+        return None
+    fixes = [f if f.speed_mps is None or f.speed_mps >= STANDSTILL_MPS else replace(f, speed_mps=0.0) for f in log.fixes]
+    dist = travelled(fixes, order[0][0], order[-1][0])
+    if dist is None or dist < 1.0:
+        return None
+    sigma = max(TRAVEL_REL_SIGMA * dist, 0.02)
+    return Travel(np.array([centres[n] for _, n in order]), dist, sigma)
+
+
 # -- the stage --------------------------------------------------------------------------------------------
 def run(ctx: StageContext) -> Path:
     """Level and georeference the SfM model; returns ``work_dir/georef``."""
@@ -368,7 +426,7 @@ def run(ctx: StageContext) -> Path:
     fit_info: dict[str, Any]
     if frame is not None and len(obs) >= 2:
         sigma = 0.5 if level_info["method"] == "imu" else 2.0  # degrees: how far the fit may tilt the levelling
-        sim, fit_info = fit_levelled(obs, up, level_sigma_deg=sigma)
+        sim, fit_info = fit_levelled(obs, up, level_sigma_deg=sigma, travel=travel_of(ctx, rec, summary))
         georeferenced = True
     else:  # no positions: levelled only, model units
         logger.warning("georef: fewer than 2 positioned images; the model is levelled but not georeferenced")

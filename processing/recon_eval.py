@@ -296,6 +296,29 @@ def rigid_residuals(pred: list[dict[str, Any]], truth: TruthCentroids, score: St
     }
 
 
+def rigid_from_cameras(cameras: dict[str, Any], truth: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
+    """Best rigid transform of the reconstructed camera centres onto the true ones (matched by name): how
+    far the whole reconstruction sits from the truth (a metric GNSS pass is metres off, rigidly)."""
+    tc = {c["name"]: np.array(c["center"], float) for c in truth["cameras"]}
+    pairs = [(np.array(c["center"], float), tc[c["name"]]) for c in cameras["cameras"] if c.get("registered") and "center" in c and c["name"] in tc]
+    if len(pairs) < 3:
+        raise ValueError("fewer than 3 registered cameras")
+    src = np.array([p[0] for p in pairs])
+    dst = np.array([p[1] for p in pairs])
+    return rigid_fit(src, dst)
+
+
+def moved(pred: list[dict[str, Any]], R: np.ndarray, t: np.ndarray) -> list[dict[str, Any]]:
+    """Stock entries with centroid and base moved by (R, t)."""
+    out = []
+    for p in pred:
+        q = dict(p)
+        q["centroid"] = (R @ np.asarray(p["centroid"], float) + t).tolist()
+        q["base"] = (R @ np.asarray(p["base"], float) + t).tolist()
+        out.append(q)
+    return out
+
+
 def camera_errors(cameras: dict[str, Any], truth: dict[str, Any]) -> dict[str, float]:
     """Registered share and position errors of the cameras (georef cameras.json vs truth.json)."""
     tc = {c["name"]: np.array(c["center"], float) for c in truth["cameras"]}

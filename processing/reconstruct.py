@@ -40,6 +40,7 @@ class ReconstructResult:
     work_dir: Path
     outputs: dict[str, Path]
     seconds: dict[str, float] = field(default_factory=dict)
+    cpu_seconds: dict[str, float] = field(default_factory=dict)  # process CPU time per stage (all threads)
 
     @property
     def stocks_json(self) -> Path:
@@ -54,6 +55,7 @@ def run_chain(ctx: StageContext, stages: Sequence[str] = CHAIN, *, on_stage: Cal
     """Run ``stages`` in order (``detect`` first when listed); returns each stage's output and seconds."""
     outputs: dict[str, Path] = {}
     seconds: dict[str, float] = {}
+    cpu: dict[str, float] = {}
     progress = ctx.progress
     for i, name in enumerate(stages):
         def stage_progress(f: float, msg: str, _i: int = i, _name: str = name) -> None:
@@ -61,6 +63,7 @@ def run_chain(ctx: StageContext, stages: Sequence[str] = CHAIN, *, on_stage: Cal
 
         ctx.progress = stage_progress
         t0 = time.perf_counter()
+        c0 = time.process_time()
         if name == "detect":
             import importlib
 
@@ -68,11 +71,12 @@ def run_chain(ctx: StageContext, stages: Sequence[str] = CHAIN, *, on_stage: Cal
         else:
             outputs[name] = _MODULES[name].run(ctx)
         seconds[name] = time.perf_counter() - t0
-        logger.info("%s: %.1f s", name, seconds[name])
+        cpu[name] = time.process_time() - c0
+        logger.info("%s: %.1f s (%.1f CPU s)", name, seconds[name], cpu[name])
         if on_stage:
             on_stage(name, seconds[name])
     ctx.progress = progress
-    return ReconstructResult(ctx.work_dir, outputs, seconds)
+    return ReconstructResult(ctx.work_dir, outputs, seconds, cpu)
 
 
 def reconstruct_folder(
@@ -150,23 +154,62 @@ def process_folder(folder: Path, work_dir: Path, *, settings: ProcessingSettings
 class LiveRow:
     """Feature extraction and matching of a row's images as they arrive (driving order).
 
-    ``add(path)`` does one image's work (extract + match with the previous ones); the sfm stage later
-    finds them in ``work_dir/sfm/database.db`` and only maps. Positions (pose priors) are written by the
-    sfm stage from the finished GNSS log, so nothing here waits for GNSS."""
+    ``add(path)`` queues one image and returns at once; a worker process extracts its features (pycolmap's
+    SIFT holds the GIL) while a thread here stores and matches them with the previous ones in order, in
+    ``work_dir/sfm/database.db``, where the sfm stage finds them and only maps. ``finish()`` waits for the
+    queue to drain. Positions (pose priors) are written later by the sfm stage from the finished GNSS log,
+    so nothing here waits for GNSS."""
 
-    def __init__(self, work_dir: Path, *, camera: Path | None = None, settings: ProcessingSettings | None = None):
+    def __init__(self, work_dir: Path, *, camera: Path | None = None, settings: ProcessingSettings | None = None,
+                 workers: int = 1):
+        import queue
+        import threading
+
         settings = settings or ProcessingSettings()  # type: ignore[call-arg]
         cal = read_calibration(camera) if camera is not None else None
-        self.store = sfm.FeatureStore(Path(work_dir) / "sfm" / "database.db", cal, sfm.SfmOptions.from_settings(settings))
-        self.seconds = 0.0
+        self.options = sfm.SfmOptions.from_settings(settings)
+        self.store = sfm.FeatureStore(Path(work_dir) / "sfm" / "database.db", cal, self.options)
+        self.extractors = sfm.Extractors(self.options, workers=workers)
+        self.seconds = 0.0  # busy time of the storing/matching thread, extraction included when waited for
+        self.images = 0
+        self._queue: queue.Queue[Any] = queue.Queue()
+        self._error: BaseException | None = None
+        self._thread = threading.Thread(target=self._run, name="live-row", daemon=True)
+        self._thread.start()
 
     def add(self, image: Path) -> None:
-        t0 = time.perf_counter()
-        self.store.add(Path(image))
-        self.seconds += time.perf_counter() - t0
+        if self._error is not None:
+            raise self._error
+        self._queue.put((Path(image).name, self.extractors.submit(Path(image))))
+
+    def _run(self) -> None:
+        while True:
+            item = self._queue.get()
+            if item is None:
+                return
+            name, fut = item
+            try:
+                feats = fut.result()
+                t0 = time.perf_counter()
+                self.store.commit(feats)
+                self.seconds += time.perf_counter() - t0
+                self.images += 1
+            except BaseException as err:  # noqa: BLE001 - raised again by add() / finish()
+                logger.exception("live row: %s failed", name)
+                self._error = err
+
+    def finish(self) -> None:
+        """Wait until every queued image is stored and matched; raise the first failure."""
+        if self._thread.is_alive():
+            self._queue.put(None)
+            self._thread.join()
+        self.extractors.close()
+        self.store.close()
+        if self._error is not None:
+            raise self._error
 
     def close(self) -> None:
-        self.store.close()
+        self.finish()
 
     def __enter__(self) -> LiveRow:
         return self

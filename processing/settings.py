@@ -17,8 +17,8 @@ class ProcessingSettings(BaseModel):
     voxel_m: float = Field(0.02, gt=0, description="Voxel size before clustering.")
     sfm_image_size: int = Field(800, ge=200, description="SfM working resolution (long side, pixels) for SIFT features.")
     sfm_max_features: int = Field(4096, ge=256, description="Most SIFT features kept per image for SfM.")
-    sfm_overlap: int = Field(4, ge=1, description="Each image is matched with this many next images (driving order).")
-    dense_image_size: int = Field(640, ge=160, description="Dense stage resolution (long side, pixels) for optical flow.")
+    sfm_overlap: int = Field(2, ge=1, description="Each image is matched with this many next images (driving order).")
+    dense_image_size: int = Field(800, ge=160, description="Dense stage resolution (long side, pixels) for optical flow.")
     level: str = Field("auto", pattern="^(auto|imu|ground|mount)$",
                        description="Levelling before the GNSS fit: auto (camera angles, else ground plane), imu, ground, mount.")
     threads: int = Field(2, ge=1, description="CPU threads the SfM and dense stages use.")

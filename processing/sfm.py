@@ -49,7 +49,7 @@ class SfmOptions:
     max_features: int = 4096
     first_octave: int = 0  # -1 doubles the image first: 4x the time for features we do not need
     peak_threshold: float = 0.004  # below COLMAP's 0.0067: bark and soil are low-contrast
-    overlap: int = 4  # successors each image is matched with
+    overlap: int = 2  # successors each image is matched with (beyond the 2nd: ~20 matches, no help)
     threads: int = 2
     min_inliers: int = 15
     seed: int = 0
@@ -176,6 +176,78 @@ def priors_from_geo(geo: GeoFile, default_sigma: tuple[float, float] = (2.0, 3.5
 
 # -- incremental feature store ----------------------------------------------------------------------------
 @dataclass
+class Features:
+    """One image's SIFT features at native pixel coordinates."""
+
+    name: str
+    native: tuple[int, int]  # (width, height)
+    keypoints: np.ndarray  # (N, 4) float32 x, y, scale, orientation
+    descriptors: np.ndarray  # (N, 128) uint8
+
+
+_EXTRACTORS: dict[tuple[Any, ...], Any] = {}
+
+
+def _extractor(options: SfmOptions) -> Any:
+    import pycolmap
+
+    key = (options.max_features, options.first_octave, options.peak_threshold)
+    if key not in _EXTRACTORS:
+        ex = pycolmap.FeatureExtractionOptions()
+        ex.num_threads = 1
+        ex.sift.max_num_features = options.max_features
+        ex.sift.first_octave = options.first_octave
+        ex.sift.peak_threshold = options.peak_threshold
+        _EXTRACTORS[key] = pycolmap.FeatureExtractor.create(ex, pycolmap.Device.cpu)
+    return _EXTRACTORS[key]
+
+
+def extract(path: Path, options: SfmOptions) -> Features:
+    """SIFT of one image at the working resolution, keypoints scaled to native pixels. A plain function
+    of its arguments, so it runs in a worker process: pycolmap's extractor holds the GIL."""
+    import pycolmap
+
+    path = Path(path)
+    gray, native = read_gray(path, options.image_size)
+    kp, desc = _extractor(options).extract_from_uint8_array(gray)
+    mat = np.array(pycolmap.keypoints_to_matrix(kp), dtype=np.float32).reshape(-1, 4)
+    mat[:, :3] *= native[0] / gray.shape[1]  # x, y, scale to native pixels; orientation unchanged
+    return Features(path.name, native, mat, np.ascontiguousarray(np.asarray(desc.data, dtype=np.uint8)))
+
+
+class Extractors:
+    """Feature extraction in ``workers`` worker processes (0: in this one), results in submission order.
+
+    pycolmap's extractor keeps the GIL for its whole run, so threads would not overlap it with the
+    matching; processes do."""
+
+    def __init__(self, options: SfmOptions, workers: int = 1):
+        self.options = options
+        self._pool: Any = None
+        if workers > 0:
+            import multiprocessing as mp
+            from concurrent.futures import ProcessPoolExecutor
+
+            self._pool = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"))
+
+    def submit(self, path: Path) -> Any:
+        from concurrent.futures import Future
+
+        if self._pool is not None:
+            return self._pool.submit(extract, Path(path), self.options)
+        fut: Future[Features] = Future()
+        try:
+            fut.set_result(extract(Path(path), self.options))
+        except Exception as err:  # noqa: BLE001 - delivered through the future
+            fut.set_exception(err)
+        return fut
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool = None
+
+@dataclass
 class _Recent:
     image_id: int
     unit: np.ndarray  # (N, 128) float32 unit descriptors
@@ -196,12 +268,6 @@ class FeatureStore:
         self.calibration = camera
         self._recent: deque[_Recent] = deque(maxlen=max(1, options.overlap))
         self.seconds: dict[str, float] = {"extract": 0.0, "match": 0.0}
-        ex = pycolmap.FeatureExtractionOptions()
-        ex.num_threads = options.threads
-        ex.sift.max_num_features = options.max_features
-        ex.sift.first_octave = options.first_octave
-        ex.sift.peak_threshold = options.peak_threshold
-        self._extractor = pycolmap.FeatureExtractor.create(ex, pycolmap.Device.cpu)
         self._tvg = pycolmap.TwoViewGeometryOptions()
         self._tvg.min_num_inliers = options.min_inliers
         self._tvg.ransac.random_seed = options.seed
@@ -227,24 +293,29 @@ class FeatureStore:
 
     def add(self, path: Path, prior: Prior | None = None) -> int:
         """Extract, store and match one image (driving order); returns its image id."""
-        with limit_blas(1):
-            return self._add(Path(path), prior)
-
-    def _add(self, path: Path, prior: Prior | None) -> int:
-        import pycolmap
-
+        path = Path(path)
         if path.name in self._names:
             return self._names[path.name]
         t0 = time.perf_counter()
-        gray, native = read_gray(path, self.options.image_size)
-        self._ensure_camera(native)
-        if (self._camera.width, self._camera.height) != native:
-            raise SfmError(f"{path.name} is {native[0]}x{native[1]}, the row's camera {self._camera.width}x{self._camera.height}")
-        kp, desc = self._extractor.extract_from_uint8_array(gray)
-        mat = np.array(pycolmap.keypoints_to_matrix(kp), dtype=np.float32).reshape(-1, 4)
-        s = native[0] / gray.shape[1]
-        mat[:, :3] *= s  # x, y, scale to native pixels; orientation unchanged
-        image = pycolmap.Image(name=path.name, camera_id=self._camera_id)
+        feats = extract(path, self.options)
+        self.seconds["extract"] += time.perf_counter() - t0
+        return self.commit(feats, prior)
+
+    def commit(self, feats: Features, prior: Prior | None = None) -> int:
+        """Store and match one image's features (driving order); returns its image id."""
+        with limit_blas(1):
+            return self._commit(feats, prior)
+
+    def _commit(self, feats: Features, prior: Prior | None) -> int:
+        import pycolmap
+
+        if feats.name in self._names:
+            return self._names[feats.name]
+        t0 = time.perf_counter()
+        self._ensure_camera(feats.native)
+        if (self._camera.width, self._camera.height) != feats.native:
+            raise SfmError(f"{feats.name} is {feats.native[0]}x{feats.native[1]}, the row's camera {self._camera.width}x{self._camera.height}")
+        image = pycolmap.Image(name=feats.name, camera_id=self._camera_id)
         image_id = self.db.write_image(image)
         image = self.db.read_image(image_id)
         frame = pycolmap.Frame()
@@ -252,18 +323,16 @@ class FeatureStore:
         frame.rig_id = self._rig_id
         frame.add_data_id(image.data_id)
         self.db.write_frame(frame)
-        self.db.write_keypoints(image_id, mat)
-        self.db.write_descriptors(image_id, desc)
+        self.db.write_keypoints(image_id, feats.keypoints)
+        self.db.write_descriptors(image_id, pycolmap.FeatureDescriptors(pycolmap.FeatureExtractorType.SIFT, feats.descriptors))
         if prior is not None:
             self._write_prior(image, prior)
-        self._names[path.name] = image_id
-        t1 = time.perf_counter()
-        self.seconds["extract"] += t1 - t0
-        cur = _Recent(image_id, unit_descriptors(np.asarray(desc.data)), mat[:, :2].astype(np.float64))
+        self._names[feats.name] = image_id
+        cur = _Recent(image_id, unit_descriptors(feats.descriptors), feats.keypoints[:, :2].astype(np.float64))
         for prev in self._recent:
             self._match(prev, cur)
         self._recent.append(cur)
-        self.seconds["match"] += time.perf_counter() - t1
+        self.seconds["match"] += time.perf_counter() - t0
         return image_id
 
     def write_priors(self, priors: dict[str, Prior]) -> int:
@@ -347,7 +416,7 @@ def match_descriptors(a: np.ndarray, b: np.ndarray, *, max_ratio: float = 0.8, m
     rows = np.arange(len(a))
     j1 = np.argmax(sim, axis=1)
     s1 = sim[rows, j1].copy()
-    back = np.argmax(sim, axis=0)
+    back = np.argmax(b @ a.T, axis=1)  # a second product: numpy's argmax down columns is 3x slower
     sim[rows, j1] = -2.0
     s2 = sim.max(axis=1)
     a1 = np.arccos(np.clip(s1, -1.0, 1.0))
@@ -392,6 +461,11 @@ def map_database(db_path: Path, images_dir: Path, out_dir: Path, *, fixed_camera
         ip.ba_refine_extra_params = False
         ip.mapper.abs_pose_refine_focal_length = False
         ip.mapper.abs_pose_refine_extra_params = False
+    # fewer bundle adjustments (measured 7.2 -> 4.6 CPU s for 62 images, same registration)
+    ip.ba_global_frames_ratio = 1.4
+    ip.ba_global_points_ratio = 1.4
+    ip.ba_local_max_refinements = 1
+    ip.ba_global_max_refinements = 2
     ip.use_prior_position = use_priors
     ip.use_robust_loss_on_prior_position = True
     m = ip.mapper
@@ -444,12 +518,19 @@ def run(ctx: StageContext) -> Path:
         raise SfmError(f"none of the {len(images)} images is named in {geo_path}")
     with FeatureStore(out / "database.db", camera, options, native=native) as store:
         n_before = len(store.names())
-        for i, path in enumerate(images):
-            if path.name not in store:
-                store.add(path, priors.get(path.name))
-            ctx.report(0.7 * (i + 1) / len(images), f"features {i + 1}/{len(images)}")
+        todo = [p for p in images if p.name not in store]
+        t_ex = time.perf_counter()
+        pool = Extractors(options, workers=min(options.threads, 2) if len(todo) > 4 else 0)
+        try:
+            futures = [pool.submit(p) for p in todo]
+            for i, (path, fut) in enumerate(zip(todo, futures, strict=True)):
+                store.commit(fut.result(), priors.get(path.name))
+                ctx.report(0.7 * (i + 1) / len(todo), f"features {i + 1}/{len(todo)}")
+        finally:
+            pool.close()
         store.write_priors(priors)
         seconds = dict(store.seconds)
+        seconds["extract"] = time.perf_counter() - t_ex - seconds["match"]
     logger.info("sfm: %d images (%d were already extracted)", len(images), n_before)
     ctx.report(0.7, "mapping")
     t1 = time.perf_counter()

@@ -151,9 +151,9 @@ def test_flow_points_of_a_textured_board_lie_on_it() -> None:
         mask = np.zeros((240, 320), bool)
         mask[40:200, 60:260] = True  # a "stock" region
         v.sparse = np.array([[160.0, 120.0, 1.5]] * 10)
-        frames.append(dense.Frame(v, img, cv2.cvtColor(img, cv2.COLOR_GRAY2BGR), mask, dense.prior_depth(v, mask, None)))
+        frames.append(dense.Frame(v, img, cv2.cvtColor(img, cv2.COLOR_GRAY2BGR), mask, dense.prior_plane(v, mask, None)))
     pps = [dense.pair_points(frames[i], frames[i + 1], dense.pair_flow(frames[i], frames[i + 1], i, i + 1)) for i in range(2)]
-    ok = dense.consistent(pps[0], None, pps[1])
+    ok = dense.consistent({0: pps[0], 1: pps[1]}, 0, views)
     P = pps[0].X[ok]
     assert len(P) > 5000
     assert np.median(np.abs(P[:, 1] - 1.5)) < 0.003 and np.abs(P[:, 1] - 1.5).max() < 0.05

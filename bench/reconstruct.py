@@ -1,0 +1,191 @@
+"""Reconstruction of a 30 m synthetic row captured every 0.5 m: per-stage seconds, real-time factor, accuracy.
+
+Prints one JSON line. The passes (reference: RTK GNSS; target: metric GNSS, a later date, mutated world) are
+rendered once into ``--cache`` by ``sim.acquire.render_pass`` (rendering is not timed).
+
+Timing follows what the worker does on the tractor: while the row is driven, each image is handed to
+``processing.reconstruct.LiveRow`` at its capture time (the captures' own clock, from captures.json), which
+extracts its features and matches it with the previous ones at once; at Stop (the last capture) the rest
+runs: mapping (sfm), georef, dense, stocks. Reported per pass:
+
+- ``drive_s``: first to last capture; ``live_work_s``: busy time of the storing/matching thread while
+  driving (extraction runs beside it in a worker process); ``live_cpu_s``: CPU of both;
+  ``live_lag_s``: how long after Stop that work was still busy (0 = it kept up);
+  ``after_stop_s``: Stop to stocks.json; ``stages_s``: each stage's wall seconds;
+- ``rtf_after_stop`` = after_stop_s / drive_s (the worker keeps up with the tractor when <= 1);
+  ``rtf_total_cpu`` = all CPU seconds / (2 cores x drive_s): the share of the machine the row takes;
+- ``cpu_s``: process CPU seconds, and the machine's load average (other jobs inflate wall time);
+- accuracy against the truth (``processing.recon_eval``): registered share and camera position errors; stocks
+  matched one-to-one (Hungarian, 0.25 m gate), recall, precision, centroid errors against the truth surface
+  seen in >= 2 images, and (target) errors after the best rigid fit to the truth.
+
+``--batch`` times every stage after Stop instead (no work while driving): rtf = all work / drive time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+
+def _cpu() -> float:
+    """CPU seconds of this process and its finished children (the feature-extraction workers)."""
+    import resource
+
+    me, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return me.ru_utime + me.ru_stime + kids.ru_utime + kids.ru_stime
+
+
+def ensure_passes(cache: Path, length: float, seed: int) -> dict[str, Path]:
+    """World (3 rows) and the two passes of row 2, rendered once."""
+    from sim.acquire import render_pass
+    from sim.world import WorldParams, generate_world
+
+    cache.mkdir(parents=True, exist_ok=True)
+    world = cache / "world" / "world.json"
+    if not world.is_file():
+        generate_world(WorldParams(seed=seed, rows=3, length_m=length)).save(world)
+    out = {}
+    for kind, s in (("reference", seed), ("target", seed + 1)):
+        d = cache / kind
+        if not (d / "truth.json").is_file():
+            print(f"# rendering the {kind} pass into {d} (once)", file=sys.stderr)
+            render_pass(world, "2", kind, s, d)
+        out[kind] = d
+    return out
+
+
+def run_pass(acq: Path, work: Path, *, live: bool, masks: Path | None) -> dict[str, Any]:
+    from processing.context import StageContext
+    from processing.geo import parse_time, read_captures
+    from processing.reconstruct import LiveRow, run_chain
+    from processing.settings import ProcessingSettings
+
+    settings = ProcessingSettings()  # type: ignore[call-arg]
+    caps = read_captures(acq / "captures.json")
+    times = [parse_time(c["time"]).timestamp() for c in caps]
+    drive_s = times[-1] - times[0]
+    images = [acq / "images" / c["rgb"] for c in caps]
+    cpu0 = _cpu()
+    t0 = time.perf_counter()
+    live_work = 0.0
+    live_done = t0
+    live_cpu = 0.0
+    if live:
+        stop = threading.Event()
+        with LiveRow(work, camera=acq / "camera.json", settings=settings) as row:
+            for img, t in zip(images, times, strict=True):
+                wait = (t - times[0]) - (time.perf_counter() - t0)
+                if wait > 0:
+                    stop.wait(wait)  # the image is not captured yet
+                row.add(img)
+            row.finish()  # Stop: the last image is captured; wait until its features are matched
+            live_work = row.seconds
+        live_done = time.perf_counter()
+        live_cpu = _cpu() - cpu0  # the worker process is reaped by now: its CPU time counts
+    ctx = StageContext(acq_dir=acq, work_dir=work, settings=settings, masks_dir=masks)
+    result = run_chain(ctx)
+    t_end = time.perf_counter()
+    stage_s = {k: round(v, 2) for k, v in result.seconds.items()}
+    after = t_end - (t0 + drive_s) if live else t_end - t0
+    out = {
+        "images": len(images),
+        "drive_s": round(drive_s, 2),
+        "live": live,
+        "live_work_s": round(live_work, 2),
+        "live_lag_s": round(max(0.0, live_done - (t0 + drive_s)), 2) if live else None,
+        "after_stop_s": round(after, 2),
+        "stages_s": stage_s,
+        "live_cpu_s": round(live_cpu, 1),
+        "stages_cpu_s": {k: round(v, 1) for k, v in result.cpu_seconds.items()},
+        "rtf_after_stop": round(after / drive_s, 3),
+        "rtf_total_cpu": round((_cpu() - cpu0) / (2 * drive_s), 3),
+        "cpu_s": round(_cpu() - cpu0, 1),
+        "loadavg": [round(v, 2) for v in os.getloadavg()],
+    }
+    return out
+
+
+def accuracy(acq: Path, work: Path, kind: str) -> dict[str, Any]:
+    import numpy as np
+
+    from processing import recon_eval as E
+
+    truth = json.loads((acq / "truth.json").read_text())
+    world = E.load_world(acq / truth.get("world", "world.json"))
+    cams = json.loads((work / "georef" / "cameras.json").read_text())
+    out: dict[str, Any] = E.camera_errors(cams, truth)
+    row = E.truth_stocks(world, truth["row"])
+    # truth stocks of this pass: at least 300 pixels in at least 2 images
+    counts: dict[int, int] = {}
+    for px in truth["pixels"].values():
+        for sid, n in px.items():
+            if n >= 300:
+                counts[int(sid)] = counts.get(int(sid), 0) + 1
+    ids = [s.id for s in row if counts.get(s.id, 0) >= 2]
+    centres = np.array([c["center"] for c in truth["cameras"]])
+    seen = E.seen_surfaces([s for s in row if s.id in ids], truth, json.loads((acq / "camera.json").read_text()), acq / "ids")
+    tc = E.truth_centroids(row, E.lane_direction(row, centres), seen=seen)
+    st = json.loads((work / "stocks" / "stocks.json").read_text())
+    score = E.score_stocks(st["stocks"], tc, ids)
+    out.update({k: v for k, v in score.summary().items()})
+    out["fragments"] = len(st["fragments"])
+    out["dense_points"] = st["dense_points"]
+    out.update(E.rigid_residuals(st["stocks"], tc, score))
+    if kind == "target":  # metres off by the GNSS bias: match after the cameras' best rigid fit to the truth
+        R, t = E.rigid_from_cameras(cams, truth)
+        aligned = E.moved(st["stocks"], R, t)
+        s2 = E.score_stocks(aligned, tc, ids)
+        out["after_camera_fit"] = {k: v for k, v in s2.summary().items() if k not in ("unmatched_truth", "unmatched_pred")}
+        out["after_camera_fit"].update({"unmatched_truth": s2.unmatched_truth, "unmatched_pred": s2.unmatched_pred})
+        out.update(E.rigid_residuals(aligned, tc, s2))
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--cache", type=Path, default=Path(os.environ.get("VINEMAP_BENCH_CACHE", Path(tempfile.gettempdir()) / "vinemap-bench-reconstruct")))
+    ap.add_argument("--kind", choices=["reference", "target", "both"], default="both")
+    ap.add_argument("--batch", action="store_true", help="No work while driving: every stage after Stop.")
+    ap.add_argument("--masks", choices=["truth", "detect"], default="truth", help="Stock masks: the pass's truth, or the detect stage.")
+    ap.add_argument("--length", type=float, default=29.5, help="Row length, metres (29.5 m + 0.5 m margins = 30 m driven).")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--keep", type=Path, default=None, help="Keep the work folders under this folder.")
+    args = ap.parse_args()
+    passes = ensure_passes(args.cache, args.length, args.seed)
+    kinds = ["reference", "target"] if args.kind == "both" else [args.kind]
+    report: dict[str, Any] = {"bench": "reconstruct", "masks": args.masks}
+    for kind in kinds:
+        acq = passes[kind]
+        work = Path(tempfile.mkdtemp(prefix=f"recon-{kind}-")) if args.keep is None else args.keep / kind
+        if work.exists() and args.keep is not None:
+            shutil.rmtree(work)
+        masks = acq / "masks" if args.masks == "truth" else None
+        detect_s = None
+        if masks is None:  # detection first (timed apart: it could run live too, image by image)
+            from processing import detect
+            from processing.context import StageContext
+
+            td = time.perf_counter()
+            detect.run(StageContext(acq_dir=acq, work_dir=work))  # type: ignore[arg-type]
+            detect_s = round(time.perf_counter() - td, 2)
+        timing = run_pass(acq, work, live=not args.batch, masks=masks)
+        report[kind] = {**timing, "detect_s": detect_s, **accuracy(acq, work, kind)}
+        if args.keep is None:
+            shutil.rmtree(work, ignore_errors=True)
+    print(json.dumps(report))
+
+
+if __name__ == "__main__":
+    main()
