@@ -216,25 +216,24 @@ def extract(path: Path, options: SfmOptions) -> Features:
 
 
 class Extractors:
-    """Feature extraction in ``workers`` worker processes (0: in this one), results in submission order.
+    """Feature extraction in ``workers`` worker processes (0: in this one); futures resolve in order.
 
     pycolmap's extractor keeps the GIL for its whole run, so threads would not overlap it with the
-    matching; processes do."""
+    matching; worker processes do. They are plain ``python -c`` children fed over pipes (not
+    multiprocessing, whose spawn re-imports the caller's main script), so any caller can use them."""
 
     def __init__(self, options: SfmOptions, workers: int = 1):
         self.options = options
-        self._pool: Any = None
-        if workers > 0:
-            import multiprocessing as mp
-            from concurrent.futures import ProcessPoolExecutor
-
-            self._pool = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"))
+        self._workers: list[_Worker] = [_Worker() for _ in range(max(0, workers))]
+        self._next = 0
 
     def submit(self, path: Path) -> Any:
         from concurrent.futures import Future
 
-        if self._pool is not None:
-            return self._pool.submit(extract, Path(path), self.options)
+        if self._workers:
+            w = self._workers[self._next % len(self._workers)]
+            self._next += 1
+            return w.submit(Path(path), self.options)
         fut: Future[Features] = Future()
         try:
             fut.set_result(extract(Path(path), self.options))
@@ -243,9 +242,91 @@ class Extractors:
         return fut
 
     def close(self) -> None:
-        if self._pool is not None:
-            self._pool.shutdown(wait=True, cancel_futures=True)
-            self._pool = None
+        for w in self._workers:
+            w.close()
+        self._workers = []
+
+
+class _Worker:
+    """One extraction child process: pickled (path, options) in, pickled Features (or an error) out."""
+
+    def __init__(self) -> None:
+        import collections
+        import os
+        import subprocess
+        import sys
+        import threading
+
+        root = str(Path(__file__).resolve().parents[1])
+        env = dict(os.environ, PYTHONPATH=os.pathsep.join([root, os.environ.get("PYTHONPATH", "")]).rstrip(os.pathsep),
+                   OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1")
+        self._proc = subprocess.Popen([sys.executable, "-c", "from processing.sfm import _serve; _serve()"],
+                                      stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env)
+        self._pending: collections.deque[Any] = collections.deque()
+        self._lock = threading.Lock()
+        self._reader = threading.Thread(target=self._read, name="sift-reader", daemon=True)
+        self._reader.start()
+
+    def submit(self, path: Path, options: SfmOptions) -> Any:
+        import pickle
+        from concurrent.futures import Future
+
+        fut: Future[Features] = Future()
+        data = pickle.dumps((str(path), options))
+        with self._lock:
+            self._pending.append(fut)
+            assert self._proc.stdin is not None
+            self._proc.stdin.write(len(data).to_bytes(8, "little") + data)
+            self._proc.stdin.flush()
+        return fut
+
+    def _read(self) -> None:
+        import pickle
+
+        out = self._proc.stdout
+        assert out is not None
+        while True:
+            head = out.read(8)
+            if len(head) < 8:
+                break
+            ok, value = pickle.loads(out.read(int.from_bytes(head, "little")))
+            with self._lock:
+                fut = self._pending.popleft()
+            if ok:
+                fut.set_result(value)
+            else:
+                fut.set_exception(SfmError(value))
+        with self._lock:  # the child died: fail what it still owed
+            while self._pending:
+                self._pending.popleft().set_exception(SfmError("feature extraction worker exited"))
+
+    def close(self) -> None:
+        if self._proc.poll() is None and self._proc.stdin is not None:
+            self._proc.stdin.close()
+        self._proc.wait(timeout=30)
+        self._reader.join(timeout=5)
+
+
+def _serve() -> None:
+    """Body of an extraction child process (see :class:`_Worker`)."""
+    import pickle
+    import sys
+
+    inp, out = sys.stdin.buffer, sys.stdout.buffer
+    sys.stdout = sys.stderr  # nothing else may write into the reply pipe
+    while True:
+        head = inp.read(8)
+        if len(head) < 8:
+            return
+        path, options = pickle.loads(inp.read(int.from_bytes(head, "little")))
+        try:
+            reply = (True, extract(Path(path), options))
+        except Exception as err:  # noqa: BLE001 - reported to the parent
+            reply = (False, f"{Path(path).name}: {err}")
+        data = pickle.dumps(reply)
+        out.write(len(data).to_bytes(8, "little") + data)
+        out.flush()
+
 
 @dataclass
 class _Recent:

@@ -1,0 +1,134 @@
+"""The reconstruction chain end to end: a small synthetic pass (rendered once here), the CLI, real photos."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from processing import geo, recon_eval
+from processing.calibration import Calibration, write_calibration
+from processing.context import StageContext, StageError
+from processing.plyio import read_ply
+from processing.reconstruct import LiveRow, process_acquisition
+from processing.settings import ProcessingSettings
+
+
+@pytest.fixture(scope="module")
+def small_pass(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A 4.5 m row of 4 stocks (one more row behind it), 12 captures at 640x480, RTK GNSS."""
+    from sim.acquire import PassOptions, render_pass
+    from sim.world import WorldParams, generate_world
+
+    root = tmp_path_factory.mktemp("small")
+    world = generate_world(WorldParams(seed=5, rows=2, length_m=4.5, pair_rate=0.0, gap_rate=0.0))
+    world.save(root / "world" / "world.json")
+    return render_pass(root / "world" / "world.json", "1", "reference", 3, root / "pass", width=640, height=480,
+                       options=PassOptions(stops=0, workers=2))
+
+
+def _truth_centroids(acq: Path) -> tuple[recon_eval.TruthCentroids, list[int]]:
+    truth = json.loads((acq / "truth.json").read_text())
+    row = recon_eval.truth_stocks(recon_eval.load_world(acq / "world.json"), truth["row"])
+    seen = recon_eval.seen_surfaces(row, truth, json.loads((acq / "camera.json").read_text()), acq / "ids")
+    centres = np.array([c["center"] for c in truth["cameras"]])
+    return recon_eval.truth_centroids(row, recon_eval.lane_direction(row, centres), seen=seen), [s.id for s in row]
+
+
+def test_acquisition_to_ordered_stocks(small_pass: Path, tmp_path: Path) -> None:
+    work = tmp_path / "work"
+    result = process_acquisition(small_pass, work, masks=small_pass / "masks")
+    cams = json.loads((work / "georef" / "cameras.json").read_text())
+    assert cams["registered"] == cams["images"] == 12 and cams["georeferenced"] and cams["crs"] == "EPSG:32632"
+    assert cams["levelling"]["method"] == "imu" and "travelled_m" in cams["fit"]
+    assert (work / "sfm" / "geo.txt").is_file()  # written from gnss.nmea at the capture times
+    doc = json.loads(result.stocks_json.read_text())
+    tc, ids = _truth_centroids(small_pass)
+    score = recon_eval.score_stocks(doc["stocks"], tc, ids)
+    assert score.recall == 1.0 and score.precision == 1.0, score.summary()
+    assert max(score.errors_m) < 0.06, score.summary()
+    assert [s["id"] for s in doc["stocks"]] == [1, 2, 3, 4]
+    along = [s["along_m"] for s in doc["stocks"]]
+    assert along == sorted(along)
+    for s in doc["stocks"]:
+        assert 0.3 < s["height_m"] < 1.3 and s["axis"][2] > 0.5 and s["points"] > 500
+    ply = read_ply(work / "stocks" / "stocks.ply")
+    assert set(np.unique(ply.stock_id)) == {1, 2, 3, 4} and ply.points[:, 1].min() > 5e6  # UTM, double
+    # resumable: a second run does no stage again
+    stamps = {p: p.stat().st_mtime_ns for p in work.rglob("*.json")}
+    again = process_acquisition(small_pass, work, masks=small_pass / "masks")
+    assert {p: p.stat().st_mtime_ns for p in work.rglob("*.json")} == stamps
+    assert again.stocks_json == result.stocks_json
+
+
+def test_live_row_then_mapping(small_pass: Path, tmp_path: Path) -> None:
+    """Features extracted and matched as the images arrive; the sfm stage then only adds priors and maps."""
+    work = tmp_path / "work"
+    caps = geo.read_captures(small_pass / "captures.json")
+    with LiveRow(work, camera=small_pass / "camera.json") as row:
+        for c in caps:
+            row.add(small_pass / "images" / c["rgb"])
+        row.finish()
+        assert row.images == 12
+    from processing import sfm
+
+    out = sfm.run(StageContext(acq_dir=small_pass, work_dir=work))
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["registered"] == 12 and summary["priors"] == 12
+    assert summary["seconds"]["match"] < 1e-3  # nothing left to match: the live row did it
+
+
+def test_cli_reconstruct_folder(small_pass: Path, tmp_path: Path) -> None:
+    from vinemap.cli import main
+
+    images = tmp_path / "photos"
+    shutil.copytree(small_pass / "images", images, ignore=shutil.ignore_patterns("*.TIF"))
+    g = geo.write_geo(tmp_path / "geo.txt", geo.geo_from_acquisition(small_pass))
+    out = tmp_path / "out"
+    args = ["reconstruct", str(images), "--geo", str(g), "--masks", str(small_pass / "masks"),
+            "--camera", str(small_pass / "camera.json"), "--out", str(out), "-q"]
+    r = CliRunner().invoke(main, args)
+    assert r.exit_code == 0, r.output
+    summary = json.loads(r.output.strip().splitlines()[-1])
+    assert summary["stocks"] == 4 and summary["registered"] == 12
+    assert (out / "model" / "images.bin").is_file() and (out / "stocks.ply").is_file()
+    cams = json.loads((out / "cameras.json").read_text())
+    truth = {c["name"]: np.array(c["center"]) for c in json.loads((small_pass / "truth.json").read_text())["cameras"]}
+    err = [np.linalg.norm(np.array(c["center"]) - truth[c["name"]]) for c in cams["cameras"]]
+    assert np.median(err) < 0.05  # RTK priors: centimetres, in the geo.txt CRS
+    stocks = json.loads((out / "stocks.json").read_text())
+    assert stocks["crs"] == "EPSG:32632" and len(stocks["stocks"]) == 4
+
+
+def test_bad_inputs_are_clear_errors(small_pass: Path, tmp_path: Path) -> None:
+    from vinemap.cli import main
+
+    g = tmp_path / "geo.txt"
+    g.write_text("EPSG:32632\nsomeone_else.jpg 322400 5189800 480\n")
+    r = CliRunner().invoke(main, ["reconstruct", str(small_pass / "images"), "--geo", str(g), "--out", str(tmp_path / "o"), "-q"])
+    assert r.exit_code != 0 and "none of the 12 images is named" in r.output
+    bad = tmp_path / "cam.json"
+    bad.write_text('{"model": "PINHOLE", "width": 640}')
+    r = CliRunner().invoke(main, ["reconstruct", str(small_pass / "images"), "--geo", str(g), "--camera", str(bad), "--out", str(tmp_path / "o"), "-q"])
+    assert r.exit_code != 0 and "needs model, width, height, params" in r.output
+    with pytest.raises(StageError, match="not an acquisition folder"):
+        process_acquisition(tmp_path, tmp_path / "w")
+
+
+def test_sceaux_castle_registers(fixtures: Path, tmp_path: Path) -> None:
+    """Real photographs (openMVG's Sceaux castle): at least 10 of the 11 images posed with their K."""
+    from processing import sfm
+
+    folder = fixtures / "sceaux_castle" / "images"
+    K = np.loadtxt(folder / "K.txt")
+    cal = write_calibration(tmp_path / "cam.json", Calibration("PINHOLE", 2832, 2128, (K[0, 0], K[1, 1], K[0, 2] + 0.5, K[1, 2] + 0.5)))
+    ctx = StageContext(acq_dir=tmp_path, work_dir=tmp_path / "work", images_dir=folder, camera_path=cal,
+                       settings=ProcessingSettings())  # type: ignore[call-arg]
+    out = sfm.run(ctx)
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["images"] == 11 and summary["registered"] >= 10, summary
+    assert summary["mean_reprojection_px"] < 2.5
