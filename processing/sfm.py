@@ -319,6 +319,7 @@ def _serve() -> None:
         if len(head) < 8:
             return
         path, options = pickle.loads(inp.read(int.from_bytes(head, "little")))
+        reply: tuple[bool, Any]
         try:
             reply = (True, extract(Path(path), options))
         except Exception as err:  # noqa: BLE001 - reported to the parent

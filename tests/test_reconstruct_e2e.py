@@ -57,7 +57,7 @@ def test_acquisition_to_ordered_stocks(small_pass: Path, tmp_path: Path) -> None
     for s in doc["stocks"]:
         assert 0.3 < s["height_m"] < 1.3 and s["axis"][2] > 0.5 and s["points"] > 500
     ply = read_ply(work / "stocks" / "stocks.ply")
-    assert set(np.unique(ply.stock_id)) == {1, 2, 3, 4} and ply.points[:, 1].min() > 5e6  # UTM, double
+    assert ply.stock_id is not None and set(np.unique(ply.stock_id)) == {1, 2, 3, 4} and ply.points[:, 1].min() > 5e6  # UTM, double
     # resumable: a second run does no stage again
     stamps = {p: p.stat().st_mtime_ns for p in work.rglob("*.json")}
     again = process_acquisition(small_pass, work, masks=small_pass / "masks")
