@@ -479,6 +479,7 @@ class DenseResult:
     color: np.ndarray  # (N, 3) uint8 RGB
     pairs: int
     seconds: dict[str, float]
+    row_plane: tuple[np.ndarray, float] | None = None  # n . X = delta of the nearest row (local frame)
 
 
 def densify(views: list[View], images: Path, masks: Path | None, *, threads: int = 2, stride: int = 1, progress: Any = None) -> DenseResult:
@@ -555,7 +556,7 @@ def _densify(views: list[View], images: Path, masks: Path | None, *, threads: in
     P = np.concatenate(pts) if pts else np.zeros((0, 3))
     V = np.concatenate(vidx) if vidx else np.zeros(0, np.int32)
     C = np.concatenate(cols).astype(np.uint8) if cols else np.zeros((0, 3), np.uint8)
-    return DenseResult(P, V, C, n - 1, seconds)
+    return DenseResult(P, V, C, n - 1, seconds, plane)
 
 
 def run(ctx: StageContext) -> Path:
@@ -587,6 +588,7 @@ def run(ctx: StageContext) -> Path:
         "crs": cams.get("crs"),
         "origin": cams.get("origin"),
         "seconds": res.seconds,
+        "row_plane": None if res.row_plane is None else {"normal": res.row_plane[0].tolist(), "delta": res.row_plane[1]},
     }
     (out / "summary.json.part").write_text(json.dumps(summary, indent=1) + "\n")
     (out / "summary.json.part").replace(out / "summary.json")

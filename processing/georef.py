@@ -36,7 +36,7 @@ from typing import Any
 import numpy as np
 
 from processing.context import MissingInput, StageContext, StageError
-from processing.geo import GcpFile, LocalFrame, read_gcp, read_geo, transform
+from processing.geo import GcpFile, LocalFrame, read_gcp, read_geo, transform, working_crs
 from processing.sfm import Prior, priors_from_geo, read_frame, read_model, resolve_geo
 
 logger = logging.getLogger(__name__)
@@ -417,11 +417,10 @@ def run(ctx: StageContext) -> Path:
     gcp_path = ctx.gcp_path or (ctx.acq_dir / "gcp_list.txt" if (ctx.acq_dir / "gcp_list.txt").is_file() else None)
     if gcp_path is not None:
         gcp = read_gcp(gcp_path)
-        if frame is None:
-            pts = transform(np.array([[o.x, o.y, o.z] for o in gcp.observations]), gcp.crs, gcp.crs)
-            from processing.geo import working_crs
-
-            frame = LocalFrame.around(working_crs(gcp.crs, pts), transform(pts, gcp.crs, working_crs(gcp.crs, pts)))
+        if frame is None:  # ground control only: its points set the frame
+            pts = np.array([[o.x, o.y, o.z] for o in gcp.observations])
+            crs = working_crs(gcp.crs, pts)
+            frame = LocalFrame.around(crs, transform(pts, gcp.crs, crs))
         obs += triangulate_gcps(rec, gcp, frame)
     fit_info: dict[str, Any]
     if frame is not None and len(obs) >= 2:

@@ -41,6 +41,7 @@ MIN_TRUNK_VOXELS = 6
 MIN_TRUNK_SPLIT_M = 0.10  # trunks closer than this (centre to centre) cannot be told apart
 PAIR_M = 0.35  # trunks closer than this are a pair (two stocks grown close together)
 FRAGMENT_LIFT_M = 0.20  # a cluster whose lowest point is this far above the ground line is a fragment
+ROW_BAND_M = 0.6  # clusters farther than this from the row's plane belong to another row (seen behind it)
 
 
 class StocksError(StageError):
@@ -180,8 +181,11 @@ def ground_line(bases_s: np.ndarray, bases_z: np.ndarray) -> tuple[float, float]
     return float(coef[0]), float(coef[1])
 
 
-def make_stocks(points: np.ndarray, *, voxel_m: float = 0.02, eps_m: float = 0.30, track: np.ndarray | None = None) -> tuple[list[StockRecord], list[StockRecord], dict[str, Any], np.ndarray, np.ndarray]:
-    """(stocks, fragments, row info, voxel points, voxel stock ids (0 = none)) of dense points (local)."""
+def make_stocks(points: np.ndarray, *, voxel_m: float = 0.02, eps_m: float = 0.30, track: np.ndarray | None = None,
+                row_plane: tuple[np.ndarray, float] | None = None) -> tuple[list[StockRecord], list[StockRecord], dict[str, Any], np.ndarray, np.ndarray]:
+    """(stocks, fragments, row info, voxel points, voxel stock ids (0 = none)) of dense points (local).
+
+    ``row_plane`` (``n . X = delta``, the dense stage's nearest row) drops the clusters of rows behind."""
     if len(points) == 0:
         raise StocksError("no dense points to make stocks from")
     vox, inverse, counts = voxel_downsample(points, voxel_m)
@@ -189,6 +193,16 @@ def make_stocks(points: np.ndarray, *, voxel_m: float = 0.02, eps_m: float = 0.3
     origin, d = row_axis(vox, track)
     s = (vox - origin) @ d
     clusters = split_clusters(vox, labels, s)
+    other_rows = 0
+    if row_plane is not None:
+        n, delta = np.asarray(row_plane[0], float), float(row_plane[1])
+        near = [c for c in clusters if abs(float(np.median(vox[c.members] @ n)) - delta) <= ROW_BAND_M]
+        other_rows = len(clusters) - len(near)
+        clusters = near
+    if not clusters:
+        logger.warning("stocks: no cluster of %d voxels or more", MIN_CLUSTER_VOXELS)
+        row0 = {"origin_local": origin.tolist(), "direction": d.tolist(), "ground_line": None, "clusters_of_other_rows": other_rows}
+        return [], [], row0, vox, np.zeros(len(vox), np.int64)
     zmins = np.array([np.percentile(vox[c.members, 2], 1) for c in clusters])
     spos = np.array([np.median(s[c.members]) for c in clusters])
     big = np.array([len(c.members) for c in clusters]) >= np.median([len(c.members) for c in clusters]) * 0.5 if clusters else np.zeros(0, bool)
@@ -225,7 +239,8 @@ def make_stocks(points: np.ndarray, *, voxel_m: float = 0.02, eps_m: float = 0.3
         if stocks:
             near = min(stocks, key=lambda r: abs(r.along_m - f.along_m))
             near.fragments.append(f.id)
-    row = {"origin_local": origin.tolist(), "direction": d.tolist(), "ground_line": {"z0": a, "slope": b}}
+    row = {"origin_local": origin.tolist(), "direction": d.tolist(), "ground_line": {"z0": a, "slope": b},
+           "clusters_of_other_rows": other_rows}
     return stocks, frags, row, vox, ids
 
 
@@ -255,7 +270,9 @@ def run(ctx: StageContext) -> Path:
     track = _track(ctx)
     voxel = float(getattr(ctx.settings, "voxel_m", 0.02))
     eps = float(getattr(ctx.settings, "dbscan_eps_m", 0.30))
-    stocks, frags, row, vox, ids = make_stocks(points, voxel_m=voxel, eps_m=eps, track=track)
+    rp = dense.get("row_plane")
+    plane = (np.asarray(rp["normal"], float), float(rp["delta"])) if rp else None
+    stocks, frags, row, vox, ids = make_stocks(points, voxel_m=voxel, eps_m=eps, track=track, row_plane=plane)
     origin = np.asarray(dense["origin"], float) if dense.get("origin") is not None else np.zeros(3)
     keep = ids > 0
     write_ply(out / "stocks.ply", vox[keep] + origin, ids[keep])

@@ -132,3 +132,50 @@ def test_sceaux_castle_registers(fixtures: Path, tmp_path: Path) -> None:
     summary = json.loads((out / "summary.json").read_text())
     assert summary["images"] == 11 and summary["registered"] >= 10, summary
     assert summary["mean_reprojection_px"] < 2.5
+
+
+def test_ground_control_points_fix_a_metre_off_track(small_pass: Path, tmp_path: Path) -> None:
+    """Positions 2.2 m off (a metric receiver) plus four ground control points (on two posts, 0.1 and 0.9 m
+    up): the georeferenced cameras land within centimetres of the truth (8 mm with RTK positions; here the
+    cameras sit 1.5 m in front of the only four points that hold them)."""
+    import cv2
+
+    from processing import georef, sfm
+
+    truth = json.loads((small_pass / "truth.json").read_text())
+    world = recon_eval.load_world(small_pass / "world.json")
+    cam = json.loads((small_pass / "camera.json").read_text())
+    fx, fy, cx, cy, *dist = cam["params"]
+    K = np.array([[fx, 0, cx - 0.5], [0, fy, cy - 0.5], [0, 0, 1]])
+    posts = [p for p in world["posts"] if p["row"] == truth["row"]][:2]
+    points = [np.array(p["base"]) + [0, 0, dz] for p in posts for dz in (0.1, 0.9)]
+    lines = ["EPSG:32632"]
+    for k, X in enumerate(points):
+        for c in truth["cameras"]:
+            R, C = np.array(c["R_world_to_cam"]), np.array(c["center"])
+            xc = R @ (X - C)
+            if xc[2] <= 0.3:
+                continue
+            uv, _ = cv2.projectPoints(X[None], cv2.Rodrigues(R)[0], -R @ C, K, np.array(dist))
+            u, v = uv.ravel() + 0.5  # to the COLMAP/ODM pixel convention
+            if 0 <= u < cam["width"] and 0 <= v < cam["height"]:
+                lines.append(f"{X[0]:.4f} {X[1]:.4f} {X[2]:.4f} {u:.2f} {v:.2f} {c['name']} gcp{k}")
+    (tmp_path / "gcp_list.txt").write_text("\n".join(lines) + "\n")
+    g = geo.geo_from_acquisition(small_pass)
+    g.entries = [geo.GeoEntry(e.name, e.x + 1.5, e.y - 1.3, e.z + 0.8, h_acc=2.0, v_acc=3.0) for e in g.entries]
+    geo.write_geo(tmp_path / "geo.txt", g)
+    ctx = StageContext(acq_dir=small_pass, work_dir=tmp_path / "w", geo_path=tmp_path / "geo.txt",
+                       gcp_path=tmp_path / "gcp_list.txt", images_dir=small_pass / "images",
+                       camera_path=small_pass / "camera.json")
+    sfm.run(ctx)
+    out = georef.run(ctx)
+    cams = json.loads((out / "cameras.json").read_text())
+    assert cams["fit"]["observations"]["gcp"] == 4
+    tc = {c["name"]: np.array(c["center"]) for c in truth["cameras"]}
+    err = [np.linalg.norm(np.array(c["center"]) - tc[c["name"]]) for c in cams["cameras"]]
+    assert np.median(err) < 0.08, np.median(err)
+    sim = georef.Similarity.from_json(cams["transform_model_to_local"])
+    frame = sfm.read_frame(tmp_path / "w" / "sfm")
+    assert frame is not None
+    for o in georef.triangulate_gcps(sfm.read_model(tmp_path / "w" / "sfm"), geo.read_gcp(tmp_path / "gcp_list.txt"), frame):
+        assert np.linalg.norm(sim.apply(o.model)[0] - o.world) < 0.025

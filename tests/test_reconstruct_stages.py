@@ -215,3 +215,14 @@ def test_stocks_are_split_flagged_and_ordered() -> None:
     assert set(np.unique(ids)) == set(range(0, 8))
     with pytest.raises(stocks.StocksError):
         stocks.make_stocks(np.zeros((0, 3)))
+
+
+def test_stocks_of_the_row_behind_are_dropped() -> None:
+    rng = np.random.default_rng(2)
+    near = np.concatenate([_stock(rng, 0.0), _stock(rng, 1.1)])
+    far = _stock(rng, 0.5) + [0.0, 2.2, 0.0]  # the next row, seen through the gaps
+    plane = (np.array([0.0, 1.0, 0.0]), 0.0)  # the row at y = 0
+    recs, _, row, _, _ = stocks.make_stocks(np.concatenate([near, far]), row_plane=plane)
+    assert len(recs) == 2 and row["clusters_of_other_rows"] == 1
+    recs, _, _, _, ids = stocks.make_stocks(far, row_plane=plane)
+    assert recs == [] and not ids.any()
