@@ -196,9 +196,9 @@ def make_stocks(points: np.ndarray, *, voxel_m: float = 0.02, eps_m: float = 0.3
     other_rows = 0
     if row_plane is not None:
         n, delta = np.asarray(row_plane[0], float), float(row_plane[1])
-        near = [c for c in clusters if abs(float(np.median(vox[c.members] @ n)) - delta) <= ROW_BAND_M]
-        other_rows = len(clusters) - len(near)
-        clusters = near
+        in_row = [c for c in clusters if abs(float(np.median(vox[c.members] @ n)) - delta) <= ROW_BAND_M]
+        other_rows = len(clusters) - len(in_row)
+        clusters = in_row
     if not clusters:
         logger.warning("stocks: no cluster of %d voxels or more", MIN_CLUSTER_VOXELS)
         row0 = {"origin_local": origin.tolist(), "direction": d.tolist(), "ground_line": None, "clusters_of_other_rows": other_rows}
