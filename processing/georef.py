@@ -363,29 +363,38 @@ def _opencv_dist(cam: Any) -> np.ndarray:
 
 
 def travel_of(ctx: StageContext, rec: Any, summary: dict[str, Any]) -> Travel | None:
-    """The registered cameras' path and the distance the receiver's speed says it covered (acquisitions
-    with gnss.nmea and captures.json only); None where that cannot be had."""
+    """The registered cameras' path and the distance it covered: from the captures' ``distance_m`` (the
+    daemon's odometry from GNSS speed) where captures.json has it, else from the speeds in gnss.nmea
+    (acquisition folders only); None where neither is there."""
     from processing.geo import parse_time, read_captures, read_nmea, travelled
 
     caps_path, nmea = ctx.acq_dir / "captures.json", ctx.acq_dir / "gnss.nmea"
-    if ctx.images_dir is not None or not caps_path.is_file() or not nmea.is_file():
+    if ctx.images_dir is not None or not caps_path.is_file():
         return None
     try:
         caps = read_captures(caps_path)
-        log = read_nmea(nmea, date=parse_time(caps[0]["time"]).date())
     except StageError as err:
         logger.warning("georef: no travelled distance: %s", err)
         return None
     centres = camera_centres(rec)
-    order = [(parse_time(c["time"]), c["rgb"]) for c in caps if c["rgb"] in centres]
+    order = [c for c in caps if c["rgb"] in centres]
     if len(order) < 3:
         return None
-    fixes = [f if f.speed_mps is None or f.speed_mps >= STANDSTILL_MPS else replace(f, speed_mps=0.0) for f in log.fixes]
-    dist = travelled(fixes, order[0][0], order[-1][0])
+    dist: float | None = None
+    if all(isinstance(c.get("distance_m"), int | float) for c in (order[0], order[-1])):
+        dist = float(order[-1]["distance_m"]) - float(order[0]["distance_m"])  # the daemon's own odometry
+    elif nmea.is_file():
+        try:
+            log = read_nmea(nmea, date=parse_time(caps[0]["time"]).date())
+        except StageError as err:
+            logger.warning("georef: no travelled distance: %s", err)
+            return None
+        fixes = [f if f.speed_mps is None or f.speed_mps >= STANDSTILL_MPS else replace(f, speed_mps=0.0) for f in log.fixes]
+        dist = travelled(fixes, parse_time(order[0]["time"]), parse_time(order[-1]["time"]))
     if dist is None or dist < 1.0:
         return None
     sigma = max(TRAVEL_REL_SIGMA * dist, 0.02)
-    return Travel(np.array([centres[n] for _, n in order]), dist, sigma)
+    return Travel(np.array([centres[c["rgb"]] for c in order]), dist, sigma)
 
 
 # -- the stage --------------------------------------------------------------------------------------------
