@@ -190,9 +190,9 @@ def test_calibration_file_roundtrip_and_errors(tmp_path: Path) -> None:
             read_calibration(tmp_path / "bad.json")
 
 
-def _board_views(tmp_path: Path, K: np.ndarray, dist: np.ndarray, n: int = 6) -> list[Path]:
-    """Chessboard photos rendered with a known camera: the board warped by each pose's homography,
-    then distorted (inverse map by fixed-point undistortion of the target pixels)."""
+def _board_views(tmp_path: Path, K: np.ndarray, dist: np.ndarray, n: int = 6, charuco: Board | None = None) -> list[Path]:
+    """Board photos rendered with a known camera: the board warped by each pose's homography, then
+    distorted (inverse map by fixed-point undistortion of the target pixels)."""
     import cv2
 
     cols, rows, sq = 9, 6, 0.03
@@ -202,6 +202,11 @@ def _board_views(tmp_path: Path, K: np.ndarray, dist: np.ndarray, n: int = 6) ->
         for c in range(cols + 1):
             if (r + c) % 2 == 0:
                 board[(r + 1) * px:(r + 2) * px, (c + 1) * px:(c + 2) * px] = 0
+    if charuco is not None:  # squares cols x rows, the board's outer corner at texture (px, px)
+        img = charuco.charuco().generateImage((charuco.cols * px, charuco.rows * px), marginSize=0)
+        board = np.full(((charuco.rows + 2) * px, (charuco.cols + 2) * px), 255, np.uint8)
+        board[px:-px, px:-px] = img
+        sq = charuco.square_m
     W, H = 960, 720
     paths = []
     rng = np.random.default_rng(0)
@@ -209,8 +214,9 @@ def _board_views(tmp_path: Path, K: np.ndarray, dist: np.ndarray, n: int = 6) ->
         rvec = np.array([rng.uniform(-0.4, 0.4), rng.uniform(-0.4, 0.4), rng.uniform(-0.2, 0.2)])
         R, _ = cv2.Rodrigues(rvec)
         t = np.array([rng.uniform(-0.12, -0.08), rng.uniform(-0.08, -0.05), rng.uniform(0.5, 0.65)])
-        # board texture pixel (u, v) -> board metres (origin at the first inner corner)
-        S = np.array([[sq / px, 0, -2 * sq], [0, sq / px, -2 * sq], [0, 0, 1]])
+        # board texture pixel (u, v) -> board metres (origin at the first inner corner; ChArUco: the outer one)
+        o = 1 if charuco is not None else 2
+        S = np.array([[sq / px, 0, -o * sq], [0, sq / px, -o * sq], [0, 0, 1]])
         Hm = K @ np.column_stack([R[:, 0], R[:, 1], t]) @ S
         ys, xs = np.mgrid[0:H, 0:W].astype(np.float32)
         und = cv2.undistortPoints(np.stack([xs.ravel(), ys.ravel()], -1).reshape(-1, 1, 2), K, dist, P=K).reshape(H, W, 2)
@@ -243,3 +249,14 @@ def test_calibrate_recovers_a_known_camera(tmp_path: Path) -> None:
     assert read_calibration(out).params[0] == pytest.approx(c.params[0], rel=1e-6)
     bad = CliRunner().invoke(main, ["calibrate", str(tmp_path / "blank.png"), "--cols", "9", "--rows", "6", "--square", "0.03", "--out", str(out)])
     assert bad.exit_code != 0 and "at least 3 are needed" in bad.output
+
+
+def test_calibrate_from_charuco(tmp_path: Path) -> None:
+    K = np.array([[820.0, 0, 483.0], [0, 818.0, 356.0], [0, 0, 1]])
+    board = Board("charuco", 7, 5, 0.04, 0.03)
+    paths = _board_views(tmp_path, K, np.zeros(4), charuco=board)
+    res = calibrate(paths, board, model="PINHOLE")
+    assert len(res.used) >= 5 and res.rms_px < 1.0
+    assert res.calibration.model == "PINHOLE" and res.calibration.params[0] == pytest.approx(820.0, rel=0.02)
+    with pytest.raises(CalibrationError, match="marker size"):
+        calibrate(paths, Board("charuco", 7, 5, 0.04, 0.05))
