@@ -5,8 +5,10 @@ For each pair of neighbouring posed images (driving order) at ``settings.dense_i
 1. a prior plane for the stocks: the vertical plane of the nearest row (from the sparse SfM points on
    stock pixels; else a fronto-parallel plane at their median depth); the second image is warped onto the
    first by that plane's homography, so the optical flow left to find is small (a 0.5 m step at 1.5 m
-   from the row is a 170-px disparity at 640 px) and the row behind, 2.2 m further, is not matched;
-2. DIS optical flow both ways (OpenCV), on the whole image, read at the first image's stock pixels;
+   from the row is a 190-px disparity at 800 px) and the row behind, 2.2 m further, is not matched;
+2. DIS optical flow both ways (OpenCV, finest scale 0), the background greyed out (it lies at another
+   depth and would drag thin trunks along), computed only in boxes around the first image's stock pixels
+   (stocks cover ~4 % of a frame) and read at those pixels;
 3. checks: forward-backward (< ``FB_PX``), same-stock (the flow lands on a stock pixel of the second
    image's mask), epipolar (< ``EPI_PX`` from the line of the known poses);
 4. midpoint triangulation, kept if in front of both cameras, reprojecting within ``REPROJ_PX`` and with a
