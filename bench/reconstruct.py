@@ -17,7 +17,9 @@ runs: mapping (sfm), georef, dense, stocks. Reported per pass:
 - ``cpu_s``: process CPU seconds, and the machine's load average (other jobs inflate wall time);
 - accuracy against the truth (``processing.recon_eval``): registered share and camera position errors; stocks
   matched one-to-one (Hungarian, 0.25 m gate), recall, precision, centroid errors against the truth surface
-  seen in >= 2 images, and (target) errors after the best rigid fit to the truth.
+  seen in >= 2 images, and (target) errors after the best rigid fit to the truth; ``scale_error`` (the
+  reconstruction's scale against the truth, from the cameras) and ``similarity_err_median_m`` (stock
+  errors once scale too is fitted) tell how much of a rigid error is scale.
 
 ``--batch`` times every stage after Stop instead (no work while driving): rtf = all work / drive time.
 """
@@ -126,6 +128,7 @@ def accuracy(acq: Path, work: Path, kind: str) -> dict[str, Any]:
     world = E.load_world(acq / truth.get("world", "world.json"))
     cams = json.loads((work / "georef" / "cameras.json").read_text())
     out: dict[str, Any] = E.camera_errors(cams, truth)
+    out["scale_error"] = round(E.scale_error(cams, truth), 5)
     row = E.truth_stocks(world, truth["row"])
     # truth stocks of this pass: at least 300 pixels in at least 2 images
     counts: dict[int, int] = {}

@@ -279,6 +279,25 @@ def rigid_fit(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, np.ndarray]
     return R, cd - R @ cs
 
 
+def similarity_fit(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+    """(s, R, t) minimising |s R src + t - dst| (Umeyama)."""
+    ms, md = src.mean(axis=0), dst.mean(axis=0)
+    S, T = src - ms, dst - md
+    U, sv, Vt = np.linalg.svd(S.T @ T)
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
+    R = Vt.T @ D @ U.T
+    s = float((sv * np.diag(D)).sum() / (S**2).sum())
+    return s, R, md - s * R @ ms
+
+
+def scale_error(cameras: dict[str, Any], truth: dict[str, Any]) -> float:
+    """Relative scale error of the reconstruction (camera centres against the true ones): s - 1."""
+    tc = {c["name"]: np.array(c["center"], float) for c in truth["cameras"]}
+    pairs = [(np.array(c["center"], float), tc[c["name"]]) for c in cameras["cameras"] if c.get("registered") and "center" in c and c["name"] in tc]
+    s, _, _ = similarity_fit(np.array([p[0] for p in pairs]), np.array([p[1] for p in pairs]))
+    return s - 1.0
+
+
 def rigid_residuals(pred: list[dict[str, Any]], truth: TruthCentroids, score: StockScore) -> dict[str, float]:
     """Centroid errors after the best rigid fit of the matched predictions onto the truth."""
     idx = sorted(score.matched)
@@ -288,7 +307,10 @@ def rigid_residuals(pred: list[dict[str, Any]], truth: TruthCentroids, score: St
     T = np.array([truth.visible[score.matched[i]] for i in idx])
     R, t = rigid_fit(P, T)
     e = np.linalg.norm(P @ R.T + t - T, axis=1)
+    s_, Rs, ts = similarity_fit(P, T)
+    es = np.linalg.norm(s_ * P @ Rs.T + ts - T, axis=1)
     return {
+        "similarity_err_median_m": round(float(np.median(es)), 4),
         "rigid_err_median_m": round(float(np.median(e)), 4),
         "rigid_err_p95_m": round(float(np.percentile(e, 95)), 4),
         "rigid_rotation_deg": round(float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1)))), 3),
