@@ -43,6 +43,7 @@ class Sample:
     name: str
     image: Path
     truth: Callable[[], tuple[np.ndarray, np.ndarray | None]]
+    row_ids: frozenset[int] | None = None  # stocks of the imaged row (a pass folder's truth.json)
 
 
 @dataclass(frozen=True)
@@ -61,6 +62,7 @@ class EvalReport:
     ap50: float
     min_truth_fraction: float
     iou: float
+    scope: str
     seconds: float
 
     def as_dict(self) -> dict[str, Any]:
@@ -80,6 +82,16 @@ def pass_samples(folder: str | Path) -> list[Sample]:
     """The labelled images of a synthetic pass folder."""
     folder = Path(folder)
     images = list_images(folder / "images")
+    row_ids = None
+    if (folder / "truth.json").exists():
+        import json
+
+        try:
+            row_ids = frozenset(
+                int(i) for i in json.loads((folder / "truth.json").read_text())["stocks_in_row"]
+            )
+        except (ValueError, KeyError, TypeError) as err:
+            raise DetectError(f"{folder / 'truth.json'} has no readable stocks_in_row: {err}") from err
     samples = []
     for img in images:
         mpath = folder / "masks" / mask_name(img)
@@ -103,7 +115,7 @@ def pass_samples(folder: str | Path) -> list[Sample]:
             _, labels = cv2.connectedComponents(mask.astype(np.uint8), connectivity=8, ltype=cv2.CV_32S)
             return labels, None
 
-        samples.append(Sample(img.name, img, truth))
+        samples.append(Sample(img.name, img, truth, row_ids))
     if not samples:
         raise DetectError(f"no images under {folder / 'images'}")
     return samples
@@ -212,8 +224,14 @@ def evaluate(
     *,
     min_truth_fraction: float = 0.001,
     iou: float = 0.5,
+    scope: str = "all",
     progress: Progress | None = None,
 ) -> EvalReport:
+    """``scope="row"`` counts only the stocks of the imaged row (pass folders with truth.json); the
+    stocks of other rows seen behind it become ignore regions: out of the pixel IoU, and predictions
+    lying on them are neither true nor false positives."""
+    if scope not in ("all", "row"):
+        raise ValueError(f"scope must be 'all' or 'row', got {scope!r}")
     t0 = time.monotonic()
     samples = list(samples)
     min_size = None if detector.contract.resize == "tile" else detector.input_size
@@ -224,19 +242,32 @@ def evaluate(
     for i, s in enumerate(samples):
         rgb, size = read_rgb(s.image, min_size)
         truth, ignore = s.truth()
+        if scope == "row":
+            if s.row_ids is None:
+                raise DetectError(
+                    f"{s.name}: scope 'row' needs a pass folder with truth.json (stocks_in_row)"
+                )
+            other = (truth > 0) & ~np.isin(truth, np.fromiter(s.row_ids, np.int64))
+            truth = np.where(other, 0, truth)
+            ignore = other if ignore is None else ignore | other
         if truth.shape != (size[1], size[0]):
             raise DetectError(
                 f"truth of {s.name} is {truth.shape[1]}x{truth.shape[0]}, the image {size[0]}x{size[1]}"
             )
         (det,) = detector.detect([rgb], [size])
         p = det.mask > 0
-        t = truth > 0 if ignore is None else (truth > 0) | ignore
+        t = truth > 0
+        if ignore is not None:
+            t = t | ignore
+            if scope == "row":  # other rows' pixels count neither way
+                p, t = p & ~ignore, t & ~ignore
         ii, uu = int((p & t).sum()), int((p | t).sum())
         inter += ii
         union += uu
         if uu:
             per_image.append(ii / uu)
         min_area = min_truth_fraction * size[0] * size[1]
+        assert det.labels is not None
         got, nt, ni = match_image(det.labels, [x.score for x in det.instances], truth, ignore, min_area, iou)
         scored += got
         n_truth += nt
@@ -261,5 +292,6 @@ def evaluate(
         ap50=average_precision(scored, n_truth),
         min_truth_fraction=min_truth_fraction,
         iou=iou,
+        scope=scope,
         seconds=time.monotonic() - t0,
     )

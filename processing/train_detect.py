@@ -16,7 +16,7 @@ import math
 import os
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -320,6 +320,63 @@ def _score(data: Dataset, maps: tuple[np.ndarray, np.ndarray, np.ndarray], contr
     }
 
 
+def pick_thresholds(data: Dataset, maps: tuple[np.ndarray, np.ndarray, np.ndarray], base: ModelContract,
+                    log: Callable[[str], None] | None = None) -> tuple[dict[str, float], dict[str, float]]:  # fmt: skip
+    """Mask threshold, centre threshold and centre NMS distance that maximise F1 + IoU on ``data``."""
+    best: tuple[float, dict[str, float], dict[str, float]] | None = None
+    for thr in (0.4, 0.5, 0.6):
+        for cthr in (0.1, 0.2, 0.3, 0.4):
+            for nms in (7, 11, 15, 21):
+                c = replace(base, threshold=thr, center_threshold=cthr, center_nms_px=nms)
+                f = _score(data, maps, c)
+                if log:
+                    log(
+                        f"mask {thr} centre {cthr} nms {nms}: "
+                        + ", ".join(f"{k} {v:.4f}" for k, v in f.items())
+                    )
+                if best is None or f["f1"] + f["iou"] > best[0]:
+                    best = (
+                        f["f1"] + f["iou"],
+                        {"threshold": thr, "center_threshold": cthr, "center_nms_px": nms},
+                        f,
+                    )
+    assert best is not None
+    return best[1], best[2]
+
+
+def tune(model: str | Path, data: Sequence[str | Path], out: str | Path, *, image_root: str | Path | None = None,
+         log: Callable[[str], None] = logger.info) -> dict[str, Any]:  # fmt: skip
+    """Pick a grouping model's thresholds again on labelled ``data`` (no training, no torch): the same
+    network with new contract values in its metadata, written to ``out``."""
+    import onnx
+
+    from processing.detect import Detector
+
+    det = Detector(model)
+    c = det.contract
+    if not c.grouping:
+        raise TrainError(f"{model} has no centre/offset outputs to tune")
+    dataset = load_dataset(data, (c.width, c.height), image_root, log)
+    maps = det._maps(list(dataset.images))
+    arrays = (np.stack([m.prob for m in maps]), np.stack([m.center for m in maps]),  # type: ignore[misc]
+              np.stack([m.offset for m in maps]))  # type: ignore[misc]  # fmt: skip
+    params, figures = pick_thresholds(dataset, arrays, c)
+    tuned = replace(c, threshold=params["threshold"], center_threshold=params["center_threshold"],
+                    center_nms_px=int(params["center_nms_px"]))  # fmt: skip
+    proto = onnx.load(str(model))
+    del proto.metadata_props[:]
+    onnx.helper.set_model_props(proto, tuned.to_metadata())
+    out = Path(out)
+    tmp = out.with_name(out.name + ".part")
+    onnx.save(proto, str(tmp))
+    os.replace(tmp, out)
+    log(
+        f"thresholds {params} on {len(dataset.images)} images: "
+        + ", ".join(f"{k} {v:.4f}" for k, v in figures.items())
+    )
+    return {"model": str(out), "params": params, "working_res_figures": figures}
+
+
 def _contract(cfg: TrainConfig, threshold: float, center_threshold: float, description: str) -> ModelContract:
     return ModelContract(
         width=cfg.width, height=cfg.height, channels="RGB", mean=MEAN, std=STD, layout="NCHW",
@@ -414,22 +471,17 @@ def train(
             done = True
     pick = val_set or train_set
     maps = predict(net, pick.images)
-    best: tuple[float, float, float, dict[str, float]] | None = None
-    for thr in (0.4, 0.5, 0.6):
-        for cthr in (0.1, 0.2, 0.3, 0.4):
-            f = _score(pick, maps, _contract(cfg, thr, cthr, ""))
-            key = f["f1"] + f["iou"]
-            if best is None or key > best[0]:
-                best = (key, thr, cthr, f)
-    assert best is not None
-    _, threshold, center_threshold, figures = best
-    log(f"thresholds: mask {threshold}, centre {center_threshold} on {'validation' if val_set else 'training'} "
-        "images: " + ", ".join(f"{k} {v:.4f}" for k, v in figures.items()))  # fmt: skip
+    params, figures = pick_thresholds(pick, maps, _contract(cfg, 0.5, 0.2, ""))
+    log(f"thresholds {params} on {'validation' if val_set else 'training'} images: "
+        + ", ".join(f"{k} {v:.4f}" for k, v in figures.items()))  # fmt: skip
+    threshold, center_threshold = params["threshold"], params["center_threshold"]
     description = (
         f"U-Net (base {cfg.base}, {n_params} parameters) with centre/offset grouping, trained "
         f"{time.strftime('%Y-%m-%d')} on {n} images for {step} steps; synthetic-vineyard renders, not real vineyards"
     )
-    contract = _contract(cfg, threshold, center_threshold, description)
+    contract = replace(
+        _contract(cfg, threshold, center_threshold, description), center_nms_px=int(params["center_nms_px"])
+    )
     out = Path(out)
     export_onnx(net, out, contract, sample=pick.images[: min(4, len(pick.images))])
     torch.save(net.state_dict(), out.with_suffix(".pt"))  # to continue training (--init)

@@ -80,9 +80,11 @@ def run_cmd(model: Path | None, images: tuple[Path, ...], out: Path, threads: in
 @click.option("--min-truth-fraction", type=float, default=0.001, show_default=True,
               help="A truth stock counts when it covers at least this share of the image; smaller ones are ignored.")  # fmt: skip
 @click.option("--iou", type=float, default=0.5, show_default=True, help="Mask IoU for a stock-level match.")
+@click.option("--scope", type=click.Choice(["all", "row"]), default="all", show_default=True,
+              help="all: every stock in view; row: only the imaged row's stocks (truth.json), other rows ignored.")  # fmt: skip
 @click.option("--threads", type=int, default=None, help="onnxruntime intra-op threads (default: all cores).")
 def eval_cmd(model: Path | None, data: tuple[Path, ...], image_root: Path | None, min_truth_fraction: float,
-             iou: float, threads: int | None) -> None:  # fmt: skip
+             iou: float, scope: str, threads: int | None) -> None:  # fmt: skip
     """Mask IoU, stock-level precision/recall and AP50 on labelled DATA: synthetic pass folders (images/,
     masks/, ids/), a folder of them, or COCO instance JSON. The last line is one JSON object."""
     from processing.detect import DetectError, Detector
@@ -93,12 +95,14 @@ def eval_cmd(model: Path | None, data: tuple[Path, ...], image_root: Path | None
         detector = Detector(model, threads=threads)
         bar = _Bar(len(samples), "eval", "img")
         try:
-            report = evaluate(detector, samples, min_truth_fraction=min_truth_fraction, iou=iou, progress=bar)
+            report = evaluate(
+                detector, samples, min_truth_fraction=min_truth_fraction, iou=iou, scope=scope, progress=bar
+            )
         finally:
             bar.close()
     except (DetectError, ValueError) as err:
         raise click.ClickException(str(err)) from err
-    click.echo(f"model {detector.path} ({detector.contract.name or 'unnamed'})")
+    click.echo(f"model {detector.path} ({detector.contract.name or 'unnamed'}), scope {scope}")
     click.echo(
         f"{report.images} images, {report.truth_stocks} truth stocks counted ({report.ignored_truth} too small, "
         f"ignored), {report.predictions} predicted instances: TP {report.tp}, FP {report.fp}, FN {report.fn}"
@@ -157,6 +161,23 @@ def train_cmd(data: tuple[Path, ...], out: Path, val: tuple[Path, ...], size: st
                       threads=threads, seed=seed, crop=crop_wh, val_every_s=val_every, init=init)  # type: ignore[arg-type]  # fmt: skip
     try:
         result = train(list(data), out, cfg, val=list(val), image_root=image_root, log=click.echo)
+    except TrainError as err:
+        raise click.ClickException(str(err)) from err
+    click.echo(json.dumps(result))
+
+
+@detect.command("tune")
+@_model_option("Grouping model whose thresholds are picked again (default: the shipped one).")
+@click.argument("data", nargs=-1, required=True, type=click.Path(exists=True, path_type=Path))
+@click.option("--out", "-o", "out", required=True, type=click.Path(dir_okay=False, path_type=Path),
+              help="ONNX file to write (same network, new thresholds in its metadata).")  # fmt: skip
+def tune_cmd(model: Path | None, data: tuple[Path, ...], out: Path) -> None:
+    """Pick the mask threshold, centre threshold and centre NMS distance on labelled validation DATA."""
+    from processing.detect import DEFAULT_MODEL
+    from processing.train_detect import TrainError, tune
+
+    try:
+        result = tune(model or DEFAULT_MODEL, list(data), out, log=click.echo)
     except TrainError as err:
         raise click.ClickException(str(err)) from err
     click.echo(json.dumps(result))
