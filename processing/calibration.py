@@ -113,9 +113,13 @@ class Calibration:
         return Calibration(self.model, width, height, tuple(out), dict(self.meta))
 
     def to_colmap(self) -> Any:
+        """A pycolmap camera flagged as calibrated: without ``has_prior_focal_length`` COLMAP estimates the
+        focal length again whenever it registers an image (measured: 914 -> 674 px, a row bent by 0.3 m)."""
         import pycolmap
 
-        return pycolmap.Camera(model=self.model, width=self.width, height=self.height, params=list(self.params))
+        cam = pycolmap.Camera(model=self.model, width=self.width, height=self.height, params=list(self.params))
+        cam.has_prior_focal_length = True
+        return cam
 
     @classmethod
     def from_colmap(cls, camera: Any) -> Calibration:

@@ -454,10 +454,10 @@ def interpolate_fixes(
     return out
 
 
-def travelled(fixes: Sequence[NmeaFix], t0: dt.datetime, t1: dt.datetime, *, max_gap_s: float = 2.0) -> float | None:
+def travelled(fixes: Sequence[NmeaFix], t0: dt.datetime, t1: dt.datetime, *, max_gap_s: float = 5.0) -> float | None:
     """Distance travelled between ``t0`` and ``t1`` by integrating the receiver's speed over ground
-    (trapezoids; short gaps bridged linearly); None when speeds are missing or a gap is longer than
-    ``max_gap_s``. A Doppler speed does not wander with the position error, so this sets the metric scale
+    (trapezoids; dropouts up to ``max_gap_s`` bridged linearly: a tractor's speed changes slowly); None
+    when speeds are missing or a gap is longer. A Doppler speed does not wander with the position error, so this sets the metric scale
     of a row better than metre-grade positions do (1.3 % scale error measured from positions on a metric
     pass)."""
     a, b = t0.timestamp(), t1.timestamp()

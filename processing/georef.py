@@ -42,6 +42,7 @@ from processing.sfm import Prior, priors_from_geo, read_frame, read_model, resol
 logger = logging.getLogger(__name__)
 
 
+HUBER_K = 3.0  # position residuals beyond this many sigmas are down-weighted
 STANDSTILL_MPS = 0.05  # a speed below this is the noise of a standing receiver: counted as 0
 TRAVEL_REL_SIGMA = 0.003  # relative accuracy assumed for the distance integrated from GNSS speed
 
@@ -230,12 +231,14 @@ class Observation:
 
 @dataclass
 class Travel:
-    """The distance the camera travelled along its path (integrated GNSS speed) between the first and last
-    of ``centres`` (model coordinates, capture order)."""
+    """The distance the camera travelled along its path (integrated GNSS speed) over the steps
+    ``centres[k] -> centres[k + 1]`` for k in ``steps`` (model coordinates, capture order; all steps when
+    None): steps across a GNSS dropout are left out rather than bridged."""
 
     centres: np.ndarray
     distance_m: float
     sigma_m: float
+    steps: np.ndarray | None = None
 
 
 def fit_levelled(obs: list[Observation], up_model: np.ndarray, *, level_sigma_deg: float = 2.0, travel: Travel | None = None) -> tuple[Similarity, dict[str, Any]]:
@@ -269,14 +272,18 @@ def fit_levelled(obs: list[Observation], up_model: np.ndarray, *, level_sigma_de
         return math.exp(p[0]), _rotvec(np.array([p[2], p[3], 0.0])) @ _rz(p[1]), p[4:7]
 
     steps = np.diff(travel.centres @ Rl.T, axis=0) if travel is not None else None
+    if travel is not None and steps is not None and travel.steps is not None:
+        steps = steps[travel.steps]
 
     def path_length(s: float, R: np.ndarray) -> float:
         assert steps is not None
         return float(s * np.linalg.norm((steps @ R.T)[:, :2], axis=1).sum())
 
+    weights = np.ones(len(M))  # per observation: Huber weights of the position residuals, refreshed below
+
     def residuals(p: np.ndarray) -> np.ndarray:
         s, R, t = unpack(p)
-        r = ((s * M @ R.T + t) - W) / sig
+        r = ((s * M @ R.T + t) - W) / sig * np.sqrt(weights)[:, None]
         extra = [p[2] / lvl, p[3] / lvl]
         if travel is not None:
             extra.append((path_length(s, R) - travel.distance_m) / travel.sigma_m)
@@ -288,7 +295,17 @@ def fit_levelled(obs: list[Observation], up_model: np.ndarray, *, level_sigma_de
             s0 = travel.distance_m / length0
             t0 = (W - s0 * M @ Rz0.T).mean(axis=0)
     p0 = np.array([math.log(s0), theta0, 0.0, 0.0, *t0])
-    sol = least_squares(residuals, p0, loss="soft_l1", f_scale=3.0, method="trf", x_scale="jac", max_nfev=200)
+    # robust only where the data may be wrong: iteratively reweighted (Huber at HUBER_K sigmas) on the
+    # positions, the levelling prior and the travelled distance kept quadratic (a robust loss on them let a
+    # bent model tilt 31 degrees away from a good levelling)
+    sol = None
+    for _ in range(4):
+        sol = least_squares(residuals, p0, method="trf", x_scale="jac", max_nfev=200)
+        p0 = sol.x
+        s_, R_, t_ = unpack(sol.x)
+        norm = np.linalg.norm(((s_ * M @ R_.T + t_) - W) / sig, axis=1)
+        weights = np.where(norm <= HUBER_K, 1.0, HUBER_K / np.maximum(norm, 1e-12))
+    assert sol is not None
     s, R, t = unpack(sol.x)
     sim = Similarity(s, R @ Rl, t)
     res = sim.apply(np.array([o.model for o in obs])) - W
@@ -381,6 +398,7 @@ def travel_of(ctx: StageContext, rec: Any, summary: dict[str, Any]) -> Travel | 
     if len(order) < 3:
         return None
     dist: float | None = None
+    kept: np.ndarray | None = None
     if all(isinstance(c.get("distance_m"), int | float) for c in (order[0], order[-1])):
         dist = float(order[-1]["distance_m"]) - float(order[0]["distance_m"])  # the daemon's own odometry
     elif nmea.is_file():
@@ -390,11 +408,16 @@ def travel_of(ctx: StageContext, rec: Any, summary: dict[str, Any]) -> Travel | 
             logger.warning("georef: no travelled distance: %s", err)
             return None
         fixes = [f if f.speed_mps is None or f.speed_mps >= STANDSTILL_MPS else replace(f, speed_mps=0.0) for f in log.fixes]
-        dist = travelled(fixes, parse_time(order[0]["time"]), parse_time(order[-1]["time"]))
+        # step by step, leaving out the steps with a dropout: bridging one that fell on a stop (speed 0 ->
+        # accelerating) counted 0.44 m too many on a 30 m row
+        per_step = [travelled(fixes, parse_time(a["time"]), parse_time(b["time"]), max_gap_s=0.5) for a, b in zip(order[:-1], order[1:], strict=True)]
+        kept = np.array([k for k, d in enumerate(per_step) if d is not None], int)
+        if len(kept) >= max(2, len(per_step) // 2):
+            dist = float(sum(per_step[k] for k in kept))  # type: ignore[misc]
     if dist is None or dist < 1.0:
         return None
     sigma = max(TRAVEL_REL_SIGMA * dist, 0.02)
-    return Travel(np.array([centres[c["rgb"]] for c in order]), dist, sigma)
+    return Travel(np.array([centres[c["rgb"]] for c in order]), dist, sigma, kept)
 
 
 # -- the stage --------------------------------------------------------------------------------------------
