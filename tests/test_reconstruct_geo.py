@@ -139,7 +139,8 @@ def _acquisition(tmp_path: Path) -> Path:
             lines += epoch_sentences(t, None, None, None, quality=0)
             continue
         lat = 46.838 + (k / 10) / 111_200.0
-        lines += epoch_sentences(t, lat, 6.672, 480.0, quality=4, sigma_lat_m=0.012, sigma_lon_m=0.016, sigma_alt_m=0.025)
+        lines += epoch_sentences(t, lat, 6.672, 480.0, quality=4, sigma_lat_m=0.012, sigma_lon_m=0.016, sigma_alt_m=0.025,
+                                 speed_mps=1.0)
     (acq / "gnss.nmea").write_text("".join(lines))
     caps = [{"seq": i, "time": (t0 + dt.timedelta(seconds=s)).isoformat().replace("+00:00", "Z"), "rgb": f"IMG_{i:04d}_RGB.JPG"}
             for i, s in enumerate([0.5, 1.25, 3.5, 5.0, 7.0])]
@@ -260,3 +261,20 @@ def test_calibrate_from_charuco(tmp_path: Path) -> None:
     assert res.calibration.model == "PINHOLE" and res.calibration.params[0] == pytest.approx(820.0, rel=0.02)
     with pytest.raises(CalibrationError, match="marker size"):
         calibrate(paths, Board("charuco", 7, 5, 0.04, 0.05))
+
+
+def test_travelled_distance_from_speed(tmp_path: Path) -> None:
+    acq = _acquisition(tmp_path)  # 1 m/s north for 6 s, no fix from 3.0 to 4.5 s
+    log = geo.read_nmea(acq / "gnss.nmea")
+    t0 = dt.datetime(2026, 5, 20, 8, 40, 0, tzinfo=dt.UTC)
+    at = [t0 + dt.timedelta(seconds=s) for s in (0.5, 2.5, 5.5)]
+    assert log.fixes[10].speed_mps == pytest.approx(1.0, abs=0.01)
+    assert geo.travelled(log.fixes, at[0], at[1]) == pytest.approx(2.0, abs=0.01)
+    assert geo.travelled(log.fixes, at[0], at[2]) == pytest.approx(5.0, abs=0.01)  # a 1.5 s dropout bridged
+    assert geo.travelled(log.fixes, at[0], at[2], max_gap_s=0.5) is None  # across the dropout
+    assert geo.travelled(log.fixes, at[2], at[0]) is None
+
+
+def test_calibrated_camera_keeps_its_focal() -> None:
+    cam = Calibration("PINHOLE", 640, 480, (500.0, 500.0, 320.0, 240.0)).to_colmap()
+    assert cam.has_prior_focal_length  # else COLMAP estimates the focal again at every registration
