@@ -8,6 +8,7 @@ references go first: a target can only take identities from a reference map that
 
 from __future__ import annotations
 
+import functools
 import logging
 from collections.abc import Callable
 from pathlib import Path
@@ -86,7 +87,7 @@ def _claim_wave(config: WorkerConfig, book: Logbook, wave: str) -> list[tuple[jo
             plan = ingest.prepare(reader.conn, acq_id, config.data_dir, config.settings)
             if plan.role != wave:
                 continue
-            job = book.submit(lambda c, j=job_id: jobs.claim_id(c, j, config.name)).result()
+            job = book.submit(functools.partial(jobs.claim_id, job_id=job_id, worker=config.name)).result()
             if job is not None:
                 taken.append((job, plan))
     finally:
@@ -100,8 +101,9 @@ def _record(config: WorkerConfig, book: Logbook, job: jobs.Job, plan: ingest.Pla
         for run in runs:
             if run.skipped:
                 continue
-            book.submit(lambda c, r=run: jobs.stage_started(c, job.id, r.stage)).result()
-            book.submit(lambda c, r=run: jobs.stage_finished(c, job.id, r.stage, r.seconds, str(r.output))).result()
+            book.submit(functools.partial(jobs.stage_started, job_id=job.id, stage=run.stage)).result()
+            book.submit(functools.partial(jobs.stage_finished, job_id=job.id, stage=run.stage, seconds=run.seconds,
+                                          output=str(run.output))).result()
         publish.write_rows(book, plan, plan.context(config.settings))
         book.submit(lambda c: jobs.finish(c, job.id)).result()
         return "done"

@@ -188,7 +188,7 @@ def write_files(conn: sqlite3.Connection, plan: Plan, ctx: StageContext) -> Path
     date = (acq["started_at"] or "")[:10]
     obs = observations(conn, plan.acquisition_id)
     crs = read_geo(ctx.acq_dir / "geo.txt").crs
-    features = []
+    features: list[dict[str, Any]] = []
     for o in obs:
         if o["x"] is None and o["ref_lon"] is None:
             continue

@@ -32,6 +32,8 @@ def run(ctx: StageContext) -> Path:
     if not stocks_ply.is_file():
         raise MissingInput(f"no stocks for this acquisition: {stocks_ply}")
     target = read_ply(stocks_ply)
+    if target.stock_id is None:
+        raise MissingInput(f"{stocks_ply} has no stock_id property")
     ctx.report(0.05, f"{plan.role}: {len(np.unique(target.stock_id))} stocks")
     if plan.role == "reference":
         result = _self_map(target.points, target.stock_id)

@@ -67,7 +67,7 @@ def read_band(path: Path) -> tuple[np.ndarray, BandMeta]:
     import tifffile
 
     with tifffile.TiffFile(path) as tif:
-        page = tif.pages[0]
+        page = tif.pages.first
         pixels = page.asarray().astype(np.float32)
         exif = {}
         if "ExifTag" in page.tags:

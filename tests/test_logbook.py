@@ -6,7 +6,7 @@ import threading
 import pytest
 import sqlite_utils
 
-from logbook import Logbook, LogbookError, MIGRATIONS, migrate, open_database
+from logbook import MIGRATIONS, Logbook, LogbookError, migrate, open_database
 
 TABLES = {"acquisitions", "captures", "images", "gnss_fixes", "gnss_stats", "events", "rows", "jobs",
           "job_stages", "stocks", "stock_observations"}
@@ -15,7 +15,7 @@ TABLES = {"acquisitions", "captures", "images", "gnss_fixes", "gnss_stats", "eve
 def test_migrations_apply_once_in_memory() -> None:
     db = sqlite_utils.Database(memory=True)
     assert migrate(db) == [name for name, _ in MIGRATIONS]
-    assert TABLES <= set(db.table_names())
+    assert set(db.table_names()) >= TABLES
     assert migrate(db) == []
 
 

@@ -8,11 +8,11 @@ import click
 from vinemap import config as cfg
 
 
-def _worker_config(**overrides: object):  # noqa: ANN202
+def _worker_config():  # noqa: ANN202
     from processing.worker import WorkerConfig
 
     c = cfg.load()
-    return WorkerConfig(logbook=c.logbook.path, data_dir=c.capture.data_dir, settings=c.processing, **overrides)
+    return WorkerConfig(logbook=c.logbook.path, data_dir=c.capture.data_dir, settings=c.processing)
 
 
 @click.group()
