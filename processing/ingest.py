@@ -121,6 +121,7 @@ def _captures(conn: sqlite3.Connection, acquisition_id: int, data_dir: Path) -> 
             "bands": {b: p.name for b, p in files.items() if b != "RGB"},
             "sunshine": json.loads(cap["sunshine"]) if cap["sunshine"] else None,
             "fix_quality": cap["fix_quality"],
+            "distance_m": cap["distance_m"],  # the daemon's odometry (GNSS speed): sets the model's scale
         }
         out.append({"record": record, "files": files, "lat": cap["lat"], "lon": cap["lon"], "alt": cap["alt"],
                     "quality": cap["fix_quality"], "sigma": cap["sigma_h_m"]})

@@ -440,7 +440,7 @@ def nmea_log(plan: PassPlan) -> list[str]:
             sats = int(np.clip(sats + rng.choice([-1, 1]), 9, 19))
         fix = plan.fix(t_s)
         v = plan.drive.velocity(min(max(t_s, 0.0), plan.drive.duration))
-        speed = float(np.hypot(v[0], v[1])) + abs(float(rng.normal(0, 0.01)))
+        speed = max(0.0, float(np.hypot(v[0], v[1])) + float(rng.normal(0, 0.01)))  # unbiased Doppler noise
         course = (math.degrees(math.atan2(v[0], v[1])) + plan.north_deg) % 360.0 if speed > 0.05 else 0.0
         lat, lon, alt = (None, None, None) if fix is None else fix
         lines += nmea.epoch_sentences(plan.when(t_s), lat, lon, alt, quality=plan.gnss.quality if fix else 0,
