@@ -96,10 +96,12 @@ def _status(t: dict) -> str:
 
 
 def _registered(t: dict) -> tuple[float, float, float]:
-    """The target stock's centroid mapped onto the reference (its own position when unmatched)."""
+    """The target stock's centroid mapped onto the reference: by its own transform, else by the row's
+    deformation field (a new stock between matched ones), else where it was observed."""
     c = np.asarray(t["centroid"], dtype=float)
-    if t.get("transform"):
-        c = (np.asarray(t["transform"], dtype=float) @ np.append(c, 1.0))[:3]
+    transform = t.get("transform") or t.get("field_transform")
+    if transform:
+        c = (np.asarray(transform, dtype=float) @ np.append(c, 1.0))[:3]
     return float(c[0]), float(c[1]), float(c[2])
 
 

@@ -44,6 +44,7 @@ def run(ctx: StageContext) -> Path:
         logger.warning("row %s has no reference map yet: acquisition %s left unregistered", plan.row, plan.uuid)
         result = _self_map(target.points, target.stock_id, status="unregistered")
     _residuals(result)
+    _place_unmatched(result)
     result["role"] = plan.role
     result["reference_stocks"] = plan.reference_stocks
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -63,6 +64,17 @@ def _residuals(result: dict) -> None:
             continue
         moved = (np.asarray(t["transform"], dtype=float) @ np.append(np.asarray(t["centroid"], dtype=float), 1.0))[:3]
         t["residual_m"] = float(np.linalg.norm(moved - refs[t["match"]]))
+
+
+def _place_unmatched(result: dict) -> None:
+    """New stocks (and fragments) have no transform of their own: the row's deformation field, interpolated
+    from their matched neighbours, places them on the reference map (``field_transform``)."""
+    if not any(t.get("transform") for t in result["target"]):
+        return
+    field = register.DeformationField.from_result(result)
+    for t in result["target"]:
+        if t.get("transform") is None:
+            t["field_transform"] = field.transform_at(np.asarray(t["centroid"], dtype=float)).tolist()
 
 
 def _self_map(points: np.ndarray, ids: np.ndarray | None, status: str = "reference") -> dict:

@@ -45,7 +45,7 @@ Say = Callable[[str], None]
 class DemoOptions:
     out: Path
     seed: int = 0
-    length_m: float = 12.0
+    length_m: float = 10.0
     width: int = 960
     height: int = 720
     port: int = 0  # 0: a free port
@@ -149,8 +149,8 @@ def _scenario(kind: str, world: Path, opts: DemoOptions, render_s: float, out: P
     from sim.scenario import Scenario, write_calibration
 
     cruise = float(DEFAULTS[kind]["cruise_mps"])
-    # a trigger every SPACING_M must leave the camera ~2.5 renders of time (encoding, bands, margin)
-    scale = min(1.0, SPACING_M / (cruise * 2.5 * max(render_s, 0.05) * 1.15))
+    # a trigger every SPACING_M must leave the camera ~2 renders of time (encoding, bands, a busy host)
+    scale = min(1.0, SPACING_M / (cruise * 2.0 * max(render_s, 0.05)))
     seed = opts.seed * 10 + (1 if kind == "target" else 0)
     sc = Scenario.new(world, ROW, kind, seed=seed, start_in_s=20.0, width=opts.width, height=opts.height,
                       time_scale=scale, truth=f"truth-{kind}")

@@ -11,7 +11,7 @@ import click
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=Path("demo-out"), show_default=True,
               help="Folder for everything the demo makes (emptied first).")
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed of the vineyard and the passes.")
-@click.option("--length", "length_m", type=float, default=12.0, show_default=True, help="Row length in metres.")
+@click.option("--length", "length_m", type=float, default=10.0, show_default=True, help="Row length in metres.")
 @click.option("--size", default="960x720", show_default=True, help="Render size of the virtual camera, WxH.")
 @click.option("--port", type=int, default=0, help="Server port (default: a free one).")
 @click.option("--serve", "serve_s", type=float, default=None,
