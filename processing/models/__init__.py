@@ -1,0 +1,1 @@
+"""The shipped stock-segmentation model (package data: stock_seg.onnx)."""
