@@ -190,10 +190,9 @@ def write_files(conn: sqlite3.Connection, plan: Plan, ctx: StageContext) -> Path
     date = (acq["started_at"] or "")[:10]
     obs = observations(conn, plan.acquisition_id)
     crs = read_geo(ctx.acq_dir / "geo.txt").crs
+    placed = [o for o in obs if not (o["x"] is None and o["ref_lon"] is None)]
     features: list[dict[str, Any]] = []
-    for o in obs:
-        if o["x"] is None and o["ref_lon"] is None:
-            continue
+    for o in placed:
         lon, lat = (o["ref_lon"], o["ref_lat"]) if o["x"] is None else _lonlat((o["x"], o["y"], o["z"]), crs)
         features.append({
             "type": "Feature",
@@ -207,7 +206,7 @@ def write_files(conn: sqlite3.Connection, plan: Plan, ctx: StageContext) -> Path
         w = csv.writer(fh)
         w.writerow(["stock_id", "row", "date", "status", "lat", "lon", "x", "y", "z", "residual_m", "inlier_rmse",
                     "inliers", "ndvi", "ndre"])
-        for f, o in zip(features, [o for o in obs if not (o["x"] is None and o["ref_lon"] is None)], strict=True):
+        for f, o in zip(features, placed, strict=True):
             lon, lat = f["geometry"]["coordinates"]
             w.writerow([o["stock_id"], plan.row, date, o["status"], lat, lon, o["x"], o["y"], o["z"],
                         o["residual_m"], o["inlier_rmse"], o["inliers"], o["ndvi"], o["ndre"]])

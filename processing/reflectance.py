@@ -22,7 +22,7 @@ import numpy as np
 
 from processing.context import MissingInput, StageContext
 from processing.dense import make_views, mask_path, resolve_masks
-from processing.detect import read_mask
+from processing.detect import image_size, read_mask
 from processing.geo import LocalFrame
 from processing.georef import read_georef
 from processing.plyio import read_ply
@@ -50,7 +50,7 @@ def run(ctx: StageContext) -> Path:
     masks = resolve_masks(ctx)
     images = ctx.images()
     names = [n for n in sorted(captures) if (images / n).is_file()]
-    full = _rgb_size(images / names[0]) if names else (0, 0)
+    full = image_size(images / names[0]) if names else (0, 0)
     views = [_at_size(v, full) for v in make_views(rec, names, max(full))]
     samples: dict[int, dict[str, list[np.ndarray]]] = {sid: {b: [] for b in BANDS} for sid in stocks}
     seen: dict[int, int] = dict.fromkeys(stocks, 0)
@@ -167,7 +167,3 @@ def _at_size(view: Any, size: tuple[int, int]) -> Any:
     return dataclasses.replace(view, K=K, size=size)
 
 
-def _rgb_size(path: Path) -> tuple[int, int]:
-    from processing.detect import image_size
-
-    return image_size(path)

@@ -137,8 +137,7 @@ def _render_time(world: Path, opts: DemoOptions) -> float:
     sc = Scenario.new(world, ROW, "reference", seed=opts.seed, width=opts.width, height=opts.height)
     renderer = sc.renderer()
     plan = sc.plan()
-    t = plan.trajectory.duration_s * 0.5 if hasattr(plan, "trajectory") else 5.0
-    pose = sc.pose(t)
+    pose = sc.pose(float(plan.times[len(plan.times) // 2]))  # mid-row, stocks in view
     t0 = time.monotonic()
     renderer.render(pose, plan.intrinsics)
     return time.monotonic() - t0
