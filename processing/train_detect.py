@@ -501,11 +501,17 @@ def train(
     }
 
 
+HARD_PIXEL_SHARE = 0.05  # the mask loss adds the mean BCE of each image's hardest 5 % of pixels
+
+
 def _loss(torch: Any, y: Any, mask: Any, heat: Any, off: Any) -> tuple[Any, Any, Any]:
-    """Mask: BCE + soft Dice (stocks are a small share of the picture; Dice keeps thin arms in play).
+    """Mask: BCE + BCE of the hardest pixels + soft Dice (stocks are a small share of the picture; Dice
+    keeps thin arms in play, the hard pixels are posts, trunk shadows and edges that a mean BCE forgives).
     Centre: MSE x 200 on the heatmap; offsets: L1 x 0.01 in pixels over stock pixels (Panoptic-DeepLab)."""
     logits = y[:, :1]
-    bce = torch.nn.functional.binary_cross_entropy_with_logits(logits, mask)
+    per_px = torch.nn.functional.binary_cross_entropy_with_logits(logits, mask, reduction="none").flatten(1)
+    k = max(1, int(HARD_PIXEL_SHARE * per_px.shape[1]))
+    bce = per_px.mean() + torch.topk(per_px, k, dim=1).values.mean()
     p = torch.sigmoid(logits)
     inter = (p * mask).sum(dim=(1, 2, 3))
     dice = 1 - (2 * inter + 1) / (p.sum(dim=(1, 2, 3)) + mask.sum(dim=(1, 2, 3)) + 1)

@@ -9,7 +9,8 @@ triggers: what the daemon sees is otherwise a tractor at 1.3-1.6 m/s.
 
 At the end: where to look (URL, token, report) and how far the result is from the ground truth, measured
 independently of the registration (target stocks are tied to truth stocks through the target's own camera
-poses fitted to the true ones, never through the match being judged).
+poses fitted to the true ones, never through the match being judged). A residual is a matched target
+stock's registered centroid against the centroid of its truth surface seen in >= 2 of the pass's images.
 """
 
 from __future__ import annotations
@@ -362,7 +363,7 @@ def evaluate(out: Path, scenarios: dict[str, Any]) -> dict[str, Any]:
         records = _truth_records(sc)
         centres = np.array([r["center"] for r in records.values()])
         facing = ev.lane_direction(stocks, centres)
-        truth[kind] = (stocks, ev.truth_centroids(stocks, facing), records)
+        truth[kind] = (stocks, ev.truth_centroids(stocks, facing, seen=_seen(sc, stocks, records)), records)
     # each pass's stocks tied to truth stocks through its own camera poses (fitted to the true ones)
     tied = {kind: _tie(out, acqs[kind]["uuid"], *truth[kind]) for kind in ("reference", "target")}
     obs = [dict(r) for r in db.execute(
@@ -403,6 +404,19 @@ def _truth_records(sc: Any) -> dict[str, dict[str, Any]]:
     from sim.scenario import read_truth
 
     return {r["rgb"]: r for r in read_truth(sc.truth_path) if r.get("rgb")}
+
+
+def _seen(sc: Any, stocks: list, records: dict[str, dict[str, Any]]) -> dict[int, np.ndarray]:
+    """Per truth stock, its surface seen in >= 2 of the pass's images (the renderer's id buffers), so a
+    stock is judged by the part of it the pass could reconstruct, as ``bench/reconstruct.py`` does."""
+    from processing import recon_eval as ev
+
+    cams = [{"name": r["ids"].removesuffix(".png"), "center": r["center"], "R_world_to_cam": r["R_world_to_cam"]}
+            for r in records.values() if r.get("ids")]  # fmt: skip
+    if not cams:
+        return {}
+    intrinsics = next(iter(records.values()))["intrinsics"]
+    return ev.seen_surfaces(stocks, {"cameras": cams}, intrinsics, sc.truth_path)
 
 
 def _tie(out: Path, uuid: str, stocks: list, centroids: Any, records: dict[str, dict[str, Any]]) -> dict[int, int]:
