@@ -16,6 +16,8 @@ the row axis undetermined (tilt errors up to 175 degrees measured). So:
 3. *Ground control points* (ODM gcp_list.txt), where given, are triangulated in the model from their
    image observations and enter the same fit with their own sigma; three or more that span an area fix
    the full attitude on their own.
+4. *Odometry* (``processing.odometry``): where the positions are metre-grade, the images' spacing along the
+   row is then corrected to the travelled distance, which SfM's scale drift does not follow.
 
 Output ``work_dir/georef/``: ``model/`` (the COLMAP model in the local frame), ``cameras.json`` (per image:
 name, registered, centre in the geo CRS and local frame, prior and residual; the transform; the frame).
@@ -37,6 +39,7 @@ import numpy as np
 
 from processing.context import MissingInput, StageContext, StageError
 from processing.geo import GcpFile, LocalFrame, read_gcp, read_geo, transform, working_crs
+from processing.odometry import AlongTrackWarp, along_track_warp, apply_to_model
 from processing.sfm import Prior, priors_from_geo, read_frame, read_model, resolve_geo
 
 logger = logging.getLogger(__name__)
@@ -45,6 +48,7 @@ logger = logging.getLogger(__name__)
 HUBER_K = 3.0  # position residuals beyond this many sigmas are down-weighted
 STANDSTILL_MPS = 0.05  # a speed below this is the noise of a standing receiver: counted as 0
 TRAVEL_REL_SIGMA = 0.003  # relative accuracy assumed for the distance integrated from GNSS speed
+ODOMETRY_MIN_SIGMA_M = 0.10  # camera priors looser than this cannot hold the images' spacing: odometry does
 
 
 class GeorefError(StageError):
@@ -239,6 +243,8 @@ class Travel:
     distance_m: float
     sigma_m: float
     steps: np.ndarray | None = None
+    names: tuple[str, ...] = ()  # the images of ``centres``
+    per_step_m: np.ndarray | None = None  # (N - 1,) distance of each step, NaN where unknown
 
 
 def fit_levelled(obs: list[Observation], up_model: np.ndarray, *, level_sigma_deg: float = 2.0, travel: Travel | None = None) -> tuple[Similarity, dict[str, Any]]:
@@ -399,8 +405,11 @@ def travel_of(ctx: StageContext, rec: Any, summary: dict[str, Any]) -> Travel | 
         return None
     dist: float | None = None
     kept: np.ndarray | None = None
+    per_step_m: np.ndarray | None = None
     if all(isinstance(c.get("distance_m"), int | float) for c in (order[0], order[-1])):
         dist = float(order[-1]["distance_m"]) - float(order[0]["distance_m"])  # the daemon's own odometry
+        odo = np.array([c["distance_m"] if isinstance(c.get("distance_m"), int | float) else np.nan for c in order], float)
+        per_step_m = np.diff(odo)
     elif nmea.is_file():
         try:
             log = read_nmea(nmea, date=parse_time(caps[0]["time"]).date())
@@ -412,12 +421,14 @@ def travel_of(ctx: StageContext, rec: Any, summary: dict[str, Any]) -> Travel | 
         # accelerating) counted 0.44 m too many on a 30 m row
         per_step = [travelled(fixes, parse_time(a["time"]), parse_time(b["time"]), max_gap_s=0.5) for a, b in zip(order[:-1], order[1:], strict=True)]
         kept = np.array([k for k, d in enumerate(per_step) if d is not None], int)
+        per_step_m = np.array([np.nan if d is None else d for d in per_step], float)
         if len(kept) >= max(2, len(per_step) // 2):
             dist = float(sum(per_step[k] for k in kept))  # type: ignore[misc]
     if dist is None or dist < 1.0:
         return None
     sigma = max(TRAVEL_REL_SIGMA * dist, 0.02)
-    return Travel(np.array([centres[c["rgb"]] for c in order]), dist, sigma, kept)
+    names = tuple(c["rgb"] for c in order)
+    return Travel(np.array([centres[n] for n in names]), dist, sigma, kept, names, per_step_m)
 
 
 # -- the stage --------------------------------------------------------------------------------------------
@@ -455,16 +466,25 @@ def run(ctx: StageContext) -> Path:
             frame = LocalFrame.around(crs, transform(pts, gcp.crs, crs))
         obs += triangulate_gcps(rec, gcp, frame)
     fit_info: dict[str, Any]
+    warp: AlongTrackWarp | None = None
     if frame is not None and len(obs) >= 2:
         sigma = 0.5 if level_info["method"] == "imu" else 2.0  # degrees: how far the fit may tilt the levelling
-        sim, fit_info = fit_levelled(obs, up, level_sigma_deg=sigma, travel=travel_of(ctx, rec, summary))
+        travel = travel_of(ctx, rec, summary)
+        sim, fit_info = fit_levelled(obs, up, level_sigma_deg=sigma, travel=travel)
         georeferenced = True
+        loose = np.median([o.sigma_h for o in obs if o.kind == "camera"] or [0.0]) > ODOMETRY_MIN_SIGMA_M
+        if travel is not None and travel.per_step_m is not None and loose:
+            warp = along_track_warp(sim.apply(travel.centres), travel.per_step_m)
+            if warp is not None:
+                fit_info["odometry_warp"] = warp.summary()
     else:  # no positions: levelled only, model units
         logger.warning("georef: fewer than 2 positioned images; the model is levelled but not georeferenced")
         sim = Similarity(1.0, rotation_to_z(up), np.zeros(3))
         fit_info = {"observations": {"camera": len(obs)}}
         georeferenced = False
     rec.transform(pycolmap.Sim3d(sim.scale, pycolmap.Rotation3d(sim.R), sim.t))
+    if warp is not None:
+        apply_to_model(rec, warp)
     tmp = out / "model.part"
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
@@ -479,7 +499,7 @@ def run(ctx: StageContext) -> Path:
     for n in names:
         entry: dict[str, Any] = {"name": n, "registered": n in centres}
         if n in centres:
-            local = sim.apply(centres[n])[0]
+            local = sim.apply(centres[n])[0] if warp is None else warp.apply(sim.apply(centres[n]))[0]
             entry["center_local"] = local.tolist()
             if frame is not None and georeferenced:
                 entry["center"] = frame.to_world(local)[0].tolist()

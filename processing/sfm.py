@@ -365,6 +365,7 @@ class FeatureStore:
             self._rig_id = rigs[0].rig_id if rigs else None
         elif native is not None:
             self._ensure_camera(native)
+        self._reload_recent()
 
     # public
     def __contains__(self, name: str) -> bool:
@@ -450,6 +451,14 @@ class FeatureStore:
         self.close()
 
     # private
+    def _reload_recent(self) -> None:
+        """On reopening (a row followed live, a resumed stage), the last images stored are the next one's
+        neighbours: without them the chain of matches would break where the store was closed."""
+        for image_id in sorted(self._names.values())[-max(1, self.options.overlap) :]:
+            keypoints = self.db.read_keypoints(image_id)
+            descriptors = self.db.read_descriptors(image_id).data
+            self._recent.append(_Recent(image_id, unit_descriptors(descriptors), keypoints[:, :2].astype(np.float64)))
+
     def _ensure_camera(self, native: tuple[int, int]) -> None:
         import pycolmap
 

@@ -82,6 +82,29 @@ def test_live_row_then_mapping(small_pass: Path, tmp_path: Path) -> None:
     assert summary["seconds"]["match"] < 1e-3  # nothing left to match: the live row did it
 
 
+def test_a_live_row_cut_short_is_continued_by_the_sfm_stage(small_pass: Path, tmp_path: Path) -> None:
+    """The live row stops after half the images (the row closed, the worker restarted): the sfm stage adds
+    the rest and matches the first of them with the last stored ones, so the chain does not break."""
+    import pycolmap
+
+    from processing import sfm
+
+    work = tmp_path / "work"
+    caps = geo.read_captures(small_pass / "captures.json")
+    with LiveRow(work, camera=small_pass / "camera.json") as row:
+        for c in caps[:6]:
+            row.add(small_pass / "images" / c["rgb"])
+    out = sfm.run(StageContext(acq_dir=small_pass, work_dir=work))
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["registered"] == 12
+    db = pycolmap.Database.open(str(out / "database.db"))
+    try:
+        ids = {im.name: im.image_id for im in db.read_all_images()}
+        assert len(db.read_two_view_geometry(ids[caps[5]["rgb"]], ids[caps[6]["rgb"]]).inlier_matches) >= 15
+    finally:
+        db.close()
+
+
 def test_cli_reconstruct_folder(small_pass: Path, tmp_path: Path) -> None:
     from vinemap.cli import main
 

@@ -1,0 +1,77 @@
+"""The spacing of a row's images from the tractor's odometry, where metre-grade GNSS cannot give it.
+
+Incremental SfM with sequential matching drifts in scale along a row: on a 30 m synthetic pass with metric
+GNSS the cameras were up to 7.7 cm ahead of or behind their true along-row places after the georef fit,
+while the distance integrated from the receiver's Doppler speed stayed within 2 cm of the truth over the
+whole row. Metre-grade positions cannot correct it (their noise is larger); RTK positions already do (as
+pose priors in the mapping: < 1 cm there), so this is used only for loose priors.
+
+``along_track_warp`` compares, camera by camera, the along-row position in the georeferenced model with the
+travelled distance, and returns a smooth 1D correction along the row axis (zero mean: the GNSS fit keeps the
+row's place); ``apply_to_model`` moves the cameras and the sparse points by it, so that the dense stage
+triangulates with the corrected baselines.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+SMOOTH_M = 1.0  # Gaussian smoothing of the correction along the row: SfM drift is slow, odometry steps jitter
+MIN_CAMERAS = 6
+
+
+@dataclass(frozen=True)
+class AlongTrackWarp:
+    origin: np.ndarray  # (3,) local frame: the first camera
+    direction: np.ndarray  # (3,) horizontal unit vector along the row, first camera to last
+    knots_m: np.ndarray  # along-row positions of the cameras (model)
+    shift_m: np.ndarray  # the correction added along ``direction`` at each knot
+
+    def apply(self, x: np.ndarray) -> np.ndarray:
+        x = np.asarray(x, float).reshape(-1, 3)
+        s = (x - self.origin) @ self.direction
+        return x + np.interp(s, self.knots_m, self.shift_m)[:, None] * self.direction
+
+    def summary(self) -> dict[str, float]:
+        return {"max_shift_m": round(float(np.abs(self.shift_m).max()), 4), "smooth_m": SMOOTH_M}
+
+
+def along_track_warp(centres: np.ndarray, travelled: np.ndarray, *, smooth_m: float = SMOOTH_M) -> AlongTrackWarp | None:
+    """``centres`` (N, 3) georeferenced camera centres in capture order; ``travelled`` (N - 1,) metres per
+    step from the odometry, NaN where unknown (that step keeps the model's own length). None when the
+    cameras do not move forward along one axis (reversing, a turn) or are too few."""
+    C = np.asarray(centres, float).reshape(-1, 3)
+    steps = np.asarray(travelled, float).reshape(-1)
+    if len(C) < MIN_CAMERAS or len(steps) != len(C) - 1:
+        return None
+    xy = C[:, :2] - C[:, :2].mean(axis=0)
+    u = np.linalg.svd(xy, full_matrices=False)[2][0]
+    d = np.array([u[0], u[1], 0.0])
+    if (C[-1] - C[0]) @ d < 0:
+        d = -d
+    s = (C - C[0]) @ d
+    ds = np.diff(s)
+    if np.any(ds <= 0):
+        return None
+    D = np.concatenate([[0.0], np.cumsum(np.where(np.isfinite(steps), steps, ds))])
+    e = D - s
+    w = np.exp(-0.5 * ((s[:, None] - s[None, :]) / smooth_m) ** 2)
+    e = (w @ e) / w.sum(axis=1)
+    return AlongTrackWarp(C[0].copy(), d, s, e - e.mean())
+
+
+def apply_to_model(rec: Any, warp: AlongTrackWarp) -> None:
+    """Move the registered cameras (orientation kept) and the 3D points of a pycolmap model by ``warp``."""
+    import pycolmap
+
+    for image_id in rec.reg_image_ids():
+        im = rec.image(image_id)
+        pose = im.cam_from_world()
+        R = np.asarray(pose.rotation.matrix(), float)
+        centre = warp.apply(np.asarray(im.projection_center(), float))[0]
+        rec.frame(im.frame_id).set_cam_from_world(im.camera_id, pycolmap.Rigid3d(pose.rotation, -R @ centre))
+    for point in rec.points3D.values():
+        point.xyz = warp.apply(point.xyz)[0]

@@ -1,0 +1,69 @@
+"""Along-row spacing from the odometry: the warp that undoes SfM's scale drift on metre-grade passes."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from processing.odometry import along_track_warp, apply_to_model
+
+
+def _row(n: int = 61, spacing: float = 0.5, heading_deg: float = 35.0) -> tuple[np.ndarray, np.ndarray]:
+    d = np.array([np.sin(np.radians(heading_deg)), np.cos(np.radians(heading_deg)), 0.0])
+    s = spacing * np.arange(n)
+    lateral = np.array([-d[1], d[0], 0.0]) * 0.03 * np.sin(s / 4.0)[:, None]  # a little steering
+    return s[:, None] * d + lateral + np.array([10.0, -4.0, 1.1]), d
+
+
+def test_warp_undoes_a_slow_drift_along_the_row() -> None:
+    rng = np.random.default_rng(3)
+    truth, d = _row()
+    s = (truth - truth[0]) @ d
+    drift = 0.07 * np.sin(np.pi * s / s[-1] * 1.5)  # model cameras up to 7 cm ahead/behind, as measured
+    model = truth + drift[:, None] * d
+    travelled = np.linalg.norm(np.diff(truth[:, :2], axis=0), axis=1) + rng.normal(0, 0.004, len(truth) - 1)
+    travelled[[20, 41]] = np.nan  # GNSS dropouts: those steps keep the model's length
+    warp = along_track_warp(model, travelled)
+    assert warp is not None
+    before = (model - truth) @ d
+    after = (warp.apply(model) - truth) @ d
+    before, after = before - before.mean(), after - after.mean()  # the GNSS fit owns the row's place
+    assert np.abs(before).max() > 0.06
+    assert np.abs(after).max() < 0.02 and np.abs(after).max() < np.abs(before).max() / 3
+    assert abs(float(warp.shift_m.mean())) < 1e-9
+    moved = warp.apply(model) - model
+    assert np.abs(moved - np.outer(moved @ warp.direction, warp.direction)).max() < 1e-12  # only along the row
+    assert abs(float(warp.direction @ d)) > 0.999
+
+
+def test_no_warp_for_a_pass_that_does_not_go_forward() -> None:
+    truth, _ = _row(n=20)
+    back_and_forth = np.concatenate([truth[:10], truth[9::-1]])
+    assert along_track_warp(back_and_forth, np.full(19, 0.5)) is None
+    assert along_track_warp(truth[:4], np.full(3, 0.5)) is None  # too few cameras
+    assert along_track_warp(truth, np.full(5, 0.5)) is None  # steps do not match the cameras
+
+
+def test_apply_to_model_moves_cameras_and_points_keeping_orientation() -> None:
+    pycolmap = pytest.importorskip("pycolmap")
+    truth, d = _row(n=12)
+    travelled = np.full(11, 0.5)
+    travelled[5] = 0.6  # one step 10 cm longer than the model's
+    warp = along_track_warp(truth, travelled, smooth_m=0.2)
+    assert warp is not None
+    rec = pycolmap.Reconstruction()
+    cam = pycolmap.Camera(model="SIMPLE_PINHOLE", width=640, height=480, params=[500.0, 320.0, 240.0], camera_id=1)
+    rec.add_camera_with_trivial_rig(cam)
+    R = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]])
+    rot = pycolmap.Rotation3d(R)
+    for k, c in enumerate(truth, start=1):
+        rec.add_image_with_trivial_frame(pycolmap.Image(name=f"{k:03d}.jpg", camera_id=1, image_id=k),
+                                         pycolmap.Rigid3d(rot, -R @ c))  # fmt: skip
+    pid = rec.add_point3D(truth[8] + np.array([0.0, 0.0, 0.5]), pycolmap.Track())
+    apply_to_model(rec, warp)
+    centres = np.array([rec.image(k).projection_center() for k in range(1, 13)])
+    moved = (centres - truth) @ d
+    assert np.allclose(centres, warp.apply(truth))
+    assert moved[8] - moved[3] == pytest.approx(0.1, abs=0.01)  # the long step is now in the model
+    assert np.allclose(rec.image(4).cam_from_world().rotation.matrix(), R)
+    assert np.allclose(rec.points3D[pid].xyz, warp.apply(truth[8] + np.array([0.0, 0.0, 0.5]))[0])
