@@ -24,3 +24,7 @@ class ProcessingSettings(BaseModel):
     threads: int = Field(2, ge=1, description="CPU threads the SfM and dense stages use.")
     max_attempts: int = Field(3, ge=1, description="Attempts of a failing job before it is marked failed.")
     poll_s: float = Field(2.0, gt=0, description="How often an idle worker looks for queued jobs.")
+    live: bool = Field(
+        True, description="Extract and match the features of the row being recorded as its images are downloaded "
+        "(processing.live), so that after Stop only mapping and the later stages are left."
+    )

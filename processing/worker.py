@@ -1,7 +1,7 @@
 """The post-run worker: every closed acquisition is processed without anyone asking.
 
-One loop per process: queue jobs for closed acquisitions, claim one, prepare its folder from the logbook
-(``ingest``), run the stages (``processing.pipeline``) with progress and timings in the logbook, then write
+One loop per process, plus a thread following the row being recorded (``processing.live``): queue jobs
+for closed acquisitions, claim one, prepare its folder from the logbook (``ingest``), run the stages (``processing.pipeline``) with progress and timings in the logbook, then write
 the results back (``processing.publish``). A killed worker's job is requeued on restart and resumes at the
 first stage whose output is missing; a failing job is retried with back-off, then marked failed with its
 error.
@@ -20,6 +20,7 @@ from pathlib import Path
 
 from logbook import Logbook, jobs
 from processing import ingest, publish
+from processing.live import Follower
 from processing.pipeline import StageRun, run_pipeline
 from processing.settings import ProcessingSettings
 
@@ -43,6 +44,8 @@ class Worker:
         self._own_book = book is None
         self.stopping = threading.Event()
         self._last_progress = 0.0
+        self.follower = Follower(config.logbook, config.data_dir, config.settings) if config.settings.live else None
+        self._follower_thread: threading.Thread | None = None
 
     # -- the loop -------------------------------------------------------------------------------------
     def recover(self) -> int:
@@ -65,6 +68,9 @@ class Worker:
 
     def run_forever(self) -> None:
         self.recover()
+        if self.follower is not None:
+            self._follower_thread = threading.Thread(target=self.follower.run, args=(self.stopping,), name="live")
+            self._follower_thread.start()
         while not self.stopping.is_set():
             if not self.run_once():
                 self.stopping.wait(self.config.settings.poll_s)
@@ -80,6 +86,8 @@ class Worker:
 
     def close(self) -> None:
         self.stopping.set()
+        if self._follower_thread is not None:
+            self._follower_thread.join()
         if self._own_book:
             self.book.close()
 
@@ -94,6 +102,8 @@ class Worker:
             finally:
                 reader.conn.close()
             ctx = plan.context(self.config.settings)
+            if self.follower is not None:
+                self.follower.release(job.acquisition_id)  # its sfm stage opens the live row's database
             done = self.book.submit(lambda c: jobs.done_stages(c, job.id)).result()
 
             def on_start(stage: str) -> None:

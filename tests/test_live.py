@@ -1,0 +1,119 @@
+"""The worker's live follower: features of the row being recorded, extracted as its images are downloaded."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+
+from logbook import Logbook, jobs
+from processing.ingest import work_dir_of
+from processing.live import Follower
+from processing.settings import ProcessingSettings
+
+
+@pytest.fixture(scope="module")
+def small_pass(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    from sim.acquire import PassOptions, render_pass
+    from sim.world import WorldParams, generate_world
+
+    root = tmp_path_factory.mktemp("live")
+    world = generate_world(WorldParams(seed=5, rows=2, length_m=3.0, pair_rate=0.0, gap_rate=0.0))
+    world.save(root / "world" / "world.json")
+    return render_pass(root / "world" / "world.json", "1", "reference", 3, root / "pass", width=480, height=360,
+                       options=PassOptions(stops=0, workers=2))  # fmt: skip
+
+
+class _Recording:
+    """An acquisition being recorded, written into a real logbook the way the daemon and downloader do."""
+
+    def __init__(self, book: Logbook, pass_dir: Path, data_dir: Path) -> None:
+        self.book, self.pass_dir, self.data_dir = book, pass_dir, data_dir
+        self.captures = json.loads((pass_dir / "captures.json").read_text())
+        self.uuid = "live-test-acquisition"
+        self.id = book.insert("acquisitions", {"uuid": self.uuid, "role": "reference", "state": "recording",
+                                               "data_dir": self.uuid, "started_at": jobs.now_iso()}).result()  # fmt: skip
+        (data_dir / self.uuid).mkdir(parents=True)
+        self.capture_ids: dict[int, int] = {}
+
+    def trigger(self, seq: int) -> None:
+        cap = self.captures[seq]
+        self.capture_ids[seq] = self.book.insert("captures", {
+            "acquisition_id": self.id, "seq": seq, "trigger_wall": cap["time"], "trigger_mono": float(seq),
+            "objects": 1, "state": "announced"}).result()  # fmt: skip
+        self.book.insert("images", {"capture_id": self.capture_ids[seq], "acquisition_id": self.id, "band": "RGB",
+                                    "name": cap["rgb"], "downloaded": 0}).result()  # fmt: skip
+
+    def download(self, seq: int) -> None:
+        name = self.captures[seq]["rgb"]
+        shutil.copyfile(self.pass_dir / "images" / name, self.data_dir / self.uuid / name)
+        self.book.execute("UPDATE images SET downloaded=1, path=? WHERE capture_id=?",
+                          (f"{self.uuid}/{name}", self.capture_ids[seq])).result()  # fmt: skip
+        self.book.execute("UPDATE captures SET state='downloaded' WHERE id=?", (self.capture_ids[seq],)).result()
+
+    def fail(self, seq: int) -> None:
+        self.book.execute("UPDATE captures SET state='failed' WHERE id=?", (self.capture_ids[seq],)).result()
+
+    def close(self) -> None:
+        self.book.execute("UPDATE acquisitions SET state='closed' WHERE id=?", (self.id,)).result()
+
+
+def _stored(settings: ProcessingSettings, uuid: str) -> list[str]:
+    import pycolmap
+
+    db = pycolmap.Database.open(str(work_dir_of(settings, uuid) / "sfm" / "database.db"))
+    try:
+        return [im.name for im in sorted(db.read_all_images(), key=lambda im: im.image_id)]
+    finally:
+        db.close()
+
+
+def test_follower_extracts_in_capture_order_and_lets_go_at_close(small_pass: Path, tmp_path: Path) -> None:
+    settings = ProcessingSettings(work_dir=tmp_path / "work", camera=small_pass / "camera.json")  # type: ignore[call-arg]
+    book = Logbook(tmp_path / "logbook.sqlite")
+    try:
+        rec = _Recording(book, small_pass, tmp_path / "data")
+        follower = Follower(tmp_path / "logbook.sqlite", tmp_path / "data", settings)
+        names = [c["rgb"] for c in rec.captures]
+        for seq in range(4):
+            rec.trigger(seq)
+            rec.download(seq)
+        assert follower.poll() == 4
+        rec.trigger(4)  # announced, not downloaded yet
+        rec.trigger(5)
+        rec.download(5)
+        assert follower.poll() == 0  # 5 waits for 4: each image is matched with the ones before it
+        rec.fail(4)  # the camera lost it
+        assert follower.poll() == 1
+        rec.trigger(6)
+        rec.download(6)
+        rec.close()
+        assert follower.poll() == 0  # closed: the live row is drained and closed, 6 is the job's
+        assert _stored(settings, rec.uuid) == names[:4] + [names[5]]
+    finally:
+        book.close()
+
+
+def test_a_restarted_follower_goes_on_where_the_database_stops(small_pass: Path, tmp_path: Path) -> None:
+    settings = ProcessingSettings(work_dir=tmp_path / "work", camera=small_pass / "camera.json")  # type: ignore[call-arg]
+    book = Logbook(tmp_path / "logbook.sqlite")
+    try:
+        rec = _Recording(book, small_pass, tmp_path / "data")
+        names = [c["rgb"] for c in rec.captures]
+        first = Follower(tmp_path / "logbook.sqlite", tmp_path / "data", settings)
+        for seq in range(3):
+            rec.trigger(seq)
+            rec.download(seq)
+        assert first.poll() == 3
+        first.release()  # the worker stopped mid-row
+        for seq in range(3, 6):
+            rec.trigger(seq)
+            rec.download(seq)
+        second = Follower(tmp_path / "logbook.sqlite", tmp_path / "data", settings)
+        assert second.poll() == 3  # the three new ones; the stored ones are not extracted again
+        second.release(rec.id)
+        assert _stored(settings, rec.uuid) == names[:6]
+    finally:
+        book.close()
