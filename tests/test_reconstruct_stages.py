@@ -217,6 +217,19 @@ def test_stocks_are_split_flagged_and_ordered() -> None:
         stocks.make_stocks(np.zeros((0, 3)))
 
 
+def test_an_arm_leaning_over_the_neighbour_stays_with_its_trunk() -> None:
+    """A pair 0.24 m apart whose left stock's arm reaches 0.4 m to the right, over the neighbour's head:
+    a cut at the midpoint gave the neighbour most of that arm; grown along the wood, it stays home."""
+    rng = np.random.default_rng(4)
+    left = _stock(rng, 4.0, height=0.6, arms=(0.0, 0.4))
+    right = _stock(rng, 4.24, height=0.4, arms=(0.0, 0.0))
+    recs, _, _, _, _ = stocks.make_stocks(np.concatenate([left, right]), voxel_m=0.02, eps_m=0.30)
+    assert len(recs) == 2 and all("pair" in r.flags for r in recs)
+    for rec, pts in zip(recs, (left, right), strict=True):
+        truth = stocks.voxel_downsample(pts, 0.02)[0].mean(axis=0)
+        assert np.linalg.norm(np.asarray(rec.centroid) - truth) < 0.03, (rec.centroid, truth)
+
+
 def test_stocks_of_the_row_behind_are_dropped() -> None:
     rng = np.random.default_rng(2)
     near = np.concatenate([_stock(rng, 0.0), _stock(rng, 1.1)])
