@@ -85,16 +85,6 @@ def surface_samples(stock: TruthStock, step: float = 0.004, facing: np.ndarray |
     return P
 
 
-def voxel_centroid(points: np.ndarray, voxel: float = 0.02) -> np.ndarray:
-    keys = np.floor(points / voxel).astype(np.int64)
-    _, inv = np.unique(keys, axis=0, return_inverse=True)
-    inv = inv.ravel()
-    sums = np.zeros((inv.max() + 1, 3))
-    np.add.at(sums, inv, points)
-    counts = np.bincount(inv)
-    return (sums / counts[:, None]).mean(axis=0)
-
-
 def lane_direction(stocks: list[TruthStock], cameras: np.ndarray) -> np.ndarray:
     """Horizontal unit vector from the row towards the camera track."""
     c = cameras.mean(axis=0)
@@ -147,13 +137,18 @@ class TruthCentroids:
 
 def truth_centroids(stocks: list[TruthStock], facing: np.ndarray, voxel: float = 0.02, seen: dict[int, np.ndarray] | None = None) -> TruthCentroids:
     """Centroids per stock: ``visible`` is the seen surface's where ``seen`` is given (and not empty),
-    else the half surface facing the lane; ``full`` the whole skeleton surface's."""
+    else the half surface facing the lane, as the stocks stage takes it (``side_centroid``: the side view
+    from the lane, in ``voxel`` cells); ``full`` the whole skeleton surface's."""
+    from processing.stocks import side_centroid
+
+    along = np.cross(np.asarray(facing, float), [0.0, 0.0, 1.0])
+    along /= np.linalg.norm(along)
     vis, full, kinds, base = {}, {}, {}, {}
     for s in stocks:
         pts = seen.get(s.id) if seen is not None else None
         if pts is None or len(pts) < 20:
             pts = surface_samples(s, facing=facing)
-        vis[s.id] = voxel_centroid(pts, voxel)
+        vis[s.id] = side_centroid(pts, along, voxel)
         full[s.id] = surface_samples(s).mean(axis=0)
         kinds[s.id] = s.kind
         base[s.id] = s.base

@@ -13,7 +13,7 @@
    is a ``fragment``: listed apart, attached to the nearest stock's record, never counted as a stock.
 5. Stocks are ordered along the row axis (the camera track's direction) and numbered from 1.
 
-Descriptors per stock: centroid (of the voxel points), base point (foot of the trunk), height above the
+Descriptors per stock: centroid (of its side view: ``side_centroid``), base point (foot of the trunk), height above the
 base, principal axis, dense point count, extent along the row, flags.
 
 Output ``work_dir/stocks/``: ``stocks.ply`` (voxel points in the geo CRS, double, ``stock_id`` per point)
@@ -97,6 +97,20 @@ def row_axis(points: np.ndarray, track: np.ndarray | None) -> tuple[np.ndarray, 
         d = -d  # along the driving direction
     origin = src[0] if track is not None and len(track) >= 2 else src.mean(axis=0)
     return np.asarray(origin, float), d / np.linalg.norm(d)
+
+
+def side_centroid(points: np.ndarray, along: np.ndarray, cell: float = 0.02) -> np.ndarray:
+    """The centroid of a stock as seen from the lane: its points binned in ``cell`` squares along the row
+    and up, each square counting once (at the mean of its points). The depth a curved trunk gets from the
+    dense step does not weigh in: a plain voxel centroid sat 2-3 cm high, the trunks having fewer voxels
+    in depth than the truth surface while arms have one either way."""
+    P = np.asarray(points, float).reshape(-1, 3)
+    keys = np.floor(np.column_stack([P @ np.asarray(along, float), P[:, 2]]) / cell).astype(np.int64)
+    _, inverse = np.unique(keys, axis=0, return_inverse=True)
+    inverse = inverse.ravel()
+    sums = np.zeros((inverse.max() + 1, 3))
+    np.add.at(sums, inverse, P)
+    return (sums / np.bincount(inverse)[:, None]).mean(axis=0)
 
 
 def principal_axis(points: np.ndarray) -> np.ndarray:
@@ -255,7 +269,7 @@ def make_stocks(points: np.ndarray, *, voxel_m: float = 0.02, eps_m: float = 0.3
         base = [float(foot[:, 0].mean()), float(foot[:, 1].mean()), zb]
         ss = s[c.members]
         rec = StockRecord(
-            id=0, centroid=P.mean(axis=0).tolist(), base=base, height_m=float(np.percentile(P[:, 2], 99) - zb),
+            id=0, centroid=side_centroid(P, d, voxel_m).tolist(), base=base, height_m=float(np.percentile(P[:, 2], 99) - zb),
             axis=principal_axis(P).tolist(), points=npts, voxels=len(P), along_m=float(np.median(ss)),
             extent_along_m=float(np.percentile(ss, 99) - np.percentile(ss, 1)), trunks=c.trunks, flags=list(c.flags),
         )

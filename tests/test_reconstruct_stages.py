@@ -226,8 +226,23 @@ def test_an_arm_leaning_over_the_neighbour_stays_with_its_trunk() -> None:
     recs, _, _, _, _ = stocks.make_stocks(np.concatenate([left, right]), voxel_m=0.02, eps_m=0.30)
     assert len(recs) == 2 and all("pair" in r.flags for r in recs)
     for rec, pts in zip(recs, (left, right), strict=True):
-        truth = stocks.voxel_downsample(pts, 0.02)[0].mean(axis=0)
+        truth = stocks.side_centroid(stocks.voxel_downsample(pts, 0.02)[0], np.array([1.0, 0.0, 0.0]))
         assert np.linalg.norm(np.asarray(rec.centroid) - truth) < 0.03, (rec.centroid, truth)
+
+
+def test_side_centroid_ignores_how_deep_a_trunk_is_reconstructed() -> None:
+    """A trunk reconstructed as a flat strip or as its full front half has the same centroid."""
+    rng = np.random.default_rng(1)
+    half = _tube(rng, np.array([0.0, 0.0, 0.0]), np.array([0.0, 0.0, 0.6]), 0.045, 8000)
+    flat = half * [1.0, 0.0, 1.0] + [0.0, -0.045, 0.0]  # all depth lost
+    arm = _tube(rng, np.array([0.0, 0.0, 0.6]), np.array([0.4, 0.0, 0.62]), 0.01, 1500)
+    along = np.array([1.0, 0.0, 0.0])
+    a = stocks.side_centroid(np.concatenate([half, arm]), along)
+    b = stocks.side_centroid(np.concatenate([flat, arm]), along)
+    assert abs(a[2] - b[2]) < 0.01 and abs(a[0] - b[0]) < 0.01
+    vox_a = stocks.voxel_downsample(np.concatenate([half, arm]), 0.02)[0].mean(axis=0)
+    vox_b = stocks.voxel_downsample(np.concatenate([flat, arm]), 0.02)[0].mean(axis=0)
+    assert abs(vox_a[2] - vox_b[2]) > 0.02  # what a voxel centroid makes of it
 
 
 def test_stocks_of_the_row_behind_are_dropped() -> None:
