@@ -43,6 +43,11 @@ def run(ctx: StageContext) -> Path:
     else:
         logger.warning("row %s has no reference map yet: acquisition %s left unregistered", plan.row, plan.uuid)
         result = _self_map(target.points, target.stock_id, status="unregistered")
+    _stage_centroids(result["target"], stocks_ply.with_name("stocks.json"))
+    if plan.role == "reference":
+        _stage_centroids(result["reference"], stocks_ply.with_name("stocks.json"))
+    elif plan.reference_stocks:
+        _stage_centroids(result["reference"], Path(plan.reference_stocks).with_name("stocks.json"))
     _residuals(result)
     _place_unmatched(result)
     result["role"] = plan.role
@@ -53,6 +58,17 @@ def run(ctx: StageContext) -> Path:
     tmp.replace(out)
     ctx.report(1.0, f"{sum(t['match'] is not None for t in result['target'])} stocks matched")
     return out
+
+
+def _stage_centroids(entries: list[dict], stocks_json: Path) -> None:
+    """The stocks stage's centroid of each stock (its side view, see ``processing.stocks``) in place of the
+    plain mean of its points that the registration works with: one position per stock everywhere."""
+    if not stocks_json.is_file():
+        return
+    by_id = {int(s["id"]): s["centroid"] for s in json.loads(stocks_json.read_text())["stocks"]}
+    for e in entries:
+        if int(e["id"]) in by_id:
+            e["centroid"] = by_id[int(e["id"])]
 
 
 def _residuals(result: dict) -> None:
