@@ -85,6 +85,11 @@ def test_two_passes_keep_identities_and_publish(tmp_path: Path, passes: Path) ->
     # the first acquisition of an unnamed row opens a new row; the target is assigned to it by its track
     assert rows["acquisitions"][0][2] == "new" and rows["acquisitions"][1][1] == rows["acquisitions"][0][1]
     assert rows["acquisitions"][1][2] == "track"
+    ref_uuid = sqlite3.connect(config.logbook).execute("SELECT uuid FROM acquisitions WHERE id=1").fetchone()[0]
+    ref_stocks = json.loads((config.settings.work_dir / ref_uuid / "stocks" / "stocks.json").read_text())["stocks"]
+    by_ordinal = {r[2]: r[3:] for r in rows["stocks"]}
+    for s in ref_stocks:  # one position per stock: the stocks stage's centroid, in the logbook too
+        assert by_ordinal[s["id"]] == pytest.approx((round(s["centroid"][0], 3), round(s["centroid"][1], 3)), abs=1e-3)
     uuid = sqlite3.connect(config.logbook).execute("SELECT uuid FROM acquisitions WHERE id=2").fetchone()[0]
     publish = config.settings.work_dir / uuid / "publish"
     geo = json.loads((publish / "stocks.geojson").read_text())
