@@ -194,6 +194,8 @@ def _fill_gaps(
 
 
 def _confirmed(fit: IcpResult, params: AssignParams) -> bool:
+    if fit.fitness >= params.partial_fitness and fit.coverage >= params.partial_coverage:
+        return True
     return fit.fitness >= params.min_fitness and fit.coverage >= params.min_coverage
 
 

@@ -43,7 +43,9 @@ class AssignParams:
     drift_per_m: float = 0.05  # how much the displacement may change per metre across a split
     shift_cells: tuple[int, int] = (4, 2)  # shape shift searched, cells along x and z
     min_fitness: float = 0.3  # ICP must then find this share of the target stock's points on the reference...
-    min_coverage: float = 0.55  # ...and reach this share of the reference stock's points, or no match
+    min_coverage: float = 0.55  # ...and reach this share of the reference stock's points, or no match...
+    partial_fitness: float = 0.7  # ...unless this share of its points lie on the reference stock: then it is
+    partial_coverage: float = 0.4  # the same wood partly seen (leaves, a weak mask) and this coverage will do
 
 
 @dataclass(frozen=True)

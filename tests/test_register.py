@@ -337,3 +337,19 @@ def test_generator_truth_is_consistent() -> None:
     assert truth.new and truth.missing
     # the passes start and end at different stocks, and the target is 10 m off
     assert np.linalg.norm(tgt.points.mean(axis=0) - ref.points.mean(axis=0)) > 5
+
+
+def test_a_stock_seen_only_in_part_keeps_its_identity(clean_row) -> None:
+    """Leaves (or a weak mask) hid the upper half of one target stock: its points still lie on the
+    reference stock, so it is that stock, though it covers only part of it."""
+    ref, tgt, truth = clean_row
+    sid = int(np.unique(tgt.stock_id)[5])
+    own = tgt.stock_id == sid
+    z = tgt.points[own, 2]
+    keep = ~own | (tgt.points[:, 2] <= np.percentile(z, 45))
+    result = register(ref.points, ref.stock_id, tgt.points[keep], tgt.stock_id[keep])
+    by_id = {t["id"]: t for t in result["target"]}
+    assert by_id[sid]["match"] == truth.reference_ids[sid][0]
+    strict = AssignParams(partial_fitness=1.01)  # the coverage rule alone refuses it
+    refused = register(ref.points, ref.stock_id, tgt.points[keep], tgt.stock_id[keep], params=strict)
+    assert {t["id"]: t for t in refused["target"]}[sid]["match"] is None
