@@ -271,6 +271,13 @@ class Detector:
             raise DetectError(f"{self.path.name} is an instance model; it has no per-pixel probability")
         if self.contract.resize == "tile":
             return [_Maps(self._tiled(img)) for img in images]
+        out = self._network_maps(images)
+        if self.contract.flip_average:
+            mirrored = self._network_maps([np.ascontiguousarray(img[:, ::-1]) for img in images])
+            out = [_average(m, f) for m, f in zip(out, mirrored, strict=True)]
+        return out
+
+    def _network_maps(self, images: Sequence[np.ndarray]) -> list[_Maps]:
         out: list[_Maps] = []
         for start in range(0, len(images), self.batch):
             chunk = [self._prepare(img) for img in images[start : start + self.batch]]
@@ -409,6 +416,15 @@ class Detector:
             final.append(Instance(new, inst.score, inst.area, inst.bbox, inst.centroid))
         labels = relabel[labels]
         return Detection((labels > 0).astype(np.uint8) * 255, labels, final)
+
+
+def _average(maps: _Maps, mirrored: _Maps) -> _Maps:
+    """The maps of an image averaged with those of its mirror (flipped back; offsets' dx negated)."""
+    prob = 0.5 * (maps.prob + mirrored.prob[:, ::-1])
+    if maps.center is None or maps.offset is None or mirrored.center is None or mirrored.offset is None:
+        return _Maps(prob)
+    offset = mirrored.offset[:, :, ::-1] * np.array([-1.0, 1.0], np.float32)[:, None, None]
+    return _Maps(prob, 0.5 * (maps.center + mirrored.center[:, ::-1]), 0.5 * (maps.offset + offset))
 
 
 def components(fg: np.ndarray, prob: np.ndarray) -> tuple[np.ndarray, list[float]]:

@@ -33,8 +33,9 @@ def probability_contract(**kw: object) -> ModelContract:
 
 
 def red_probability_model(path: Path, props: dict[str, str] | None = None, *, size: tuple[int, int] = (W, H),
-                          channels: int = 3, out_rank: int = 4) -> Path:  # fmt: skip
-    """prob = sigmoid(40 * (R - 0.5)) on NCHW input scaled to 0..1: red pixels are stock."""
+                          channels: int = 3, out_rank: int = 4, ramp: bool = False) -> Path:  # fmt: skip
+    """prob = sigmoid(40 * (R - 0.5)) on NCHW input scaled to 0..1: red pixels are stock. ``ramp``: times
+    x / (w - 1), a model that is not mirror-symmetric."""
     w, h = size
     x = helper.make_tensor_value_info("image", TensorProto.FLOAT, ["n", channels, h, w])
     out_shape: list[str | int | None] = ["n", 1, h, w] if out_rank == 4 else ["n", w * h]
@@ -46,12 +47,17 @@ def red_probability_model(path: Path, props: dict[str, str] | None = None, *, si
         numpy_helper.from_array(np.array(0.5, np.float32), "half"),
         numpy_helper.from_array(np.array(40.0, np.float32), "gain"),
     ]
+    last = "prob4" if out_rank != 4 else "prob"
     nodes = [
         helper.make_node("Slice", ["image", "starts", "ends", "axes"], ["red"]),
         helper.make_node("Sub", ["red", "half"], ["centred"]),
         helper.make_node("Mul", ["centred", "gain"], ["logit"]),
-        helper.make_node("Sigmoid", ["logit"], ["prob4" if out_rank != 4 else "prob"]),
+        helper.make_node("Sigmoid", ["logit"], ["sig" if ramp else last]),
     ]
+    if ramp:
+        ramp_x = np.broadcast_to(np.linspace(0.0, 1.0, w, dtype=np.float32), (1, 1, h, w)).copy()
+        inits.append(numpy_helper.from_array(ramp_x, "ramp"))
+        nodes.append(helper.make_node("Mul", ["sig", "ramp"], [last]))
     if out_rank != 4:
         inits.append(numpy_helper.from_array(np.array([0, -1], np.int64), "flat"))
         nodes.append(helper.make_node("Reshape", ["prob4", "flat"], ["prob"]))

@@ -65,6 +65,7 @@ def test_incomplete_contract_names_only_what_is_missing() -> None:
         ("vinemap.output", "boxes", "probability"),
         ("vinemap.threshold", "1.5", "[0.0, 1.0]"),
         ("vinemap.contract", "7", "unsupported version"),
+        ("vinemap.flip_average", "yes", "'0' or '1'"),
     ],
 )
 def test_bad_contract_values_are_refused(key: str, value: str, needle: str) -> None:
@@ -108,6 +109,28 @@ def test_not_an_onnx_file_is_a_contract_error(tmp_path: Path) -> None:
 
 
 # -- the probability path -----------------------------------------------------------------------------
+
+
+def test_flip_average_is_for_resized_probability_models() -> None:
+    props = probability_contract(flip_average=True).to_metadata()
+    assert ModelContract.from_metadata(props).flip_average
+    props["vinemap.resize"] = "tile"
+    with pytest.raises(ModelContractError, match="mirror averaging"):
+        ModelContract.from_metadata(props)
+
+
+def test_flip_average_averages_an_image_with_its_mirror(tmp_path: Path) -> None:
+    """A model that is not mirror-symmetric (its output ramps up left to right): averaged with the
+    prediction on the mirrored image, flipped back, a blob gets the same probability on either side."""
+    full = (W * 4, H * 4)
+    img = red_blobs(*full, [(8, 20, 24, 40)])
+    plain = Detector(red_probability_model(tmp_path / "plain.onnx", ramp=True))
+    props = probability_contract(flip_average=True).to_metadata()
+    flip = Detector(red_probability_model(tmp_path / "flip.onnx", props, ramp=True))
+    p, m = plain.probabilities([img, np.ascontiguousarray(img[:, ::-1])])
+    both = flip.probabilities([img])[0]
+    np.testing.assert_allclose(both, 0.5 * (p + m[:, ::-1]), atol=1e-6)
+    assert p[10, 4] < 0.3 and both[10, 4] == pytest.approx(0.5, abs=0.02)  # the ramp averaged out
 
 
 def test_probability_path_gives_full_size_mask_and_instances(tmp_path: Path) -> None:
