@@ -4,9 +4,7 @@
 2. DBSCAN (Open3D ``cluster_dbscan``, ``settings.dbscan_eps_m`` = 0.30 m as the paper).
 3. A cluster holding several trunks (neighbours joined by their cordon arms, or a pair grown close
    together) is split: the lower part of the cluster is clustered again at trunk scale; two or more
-   trunks standing apart share it, each voxel going to the trunk it is joined to by the shortest path
-   through neighbouring voxels (an arm leaning over the neighbour stays with its trunk: a cut at the
-   midpoints put 7-8 cm errors on a synthetic pair). Trunks too close to be
+   trunks standing apart split it at the midpoints between them along the row. Trunks too close to be
    told apart (a pair) keep one stock flagged ``merged``; stocks split from a cluster whose trunks stand
    closer than ``PAIR_M`` are flagged ``pair``.
 4. A cluster that does not reach down to the ground line of the row (a piece of arm cut off by leaves)
@@ -41,7 +39,6 @@ TRUNK_EPS_M = 0.05  # DBSCAN radius for trunks within a cluster's lower part
 TRUNK_ZONE_M = 0.30  # height of the lower part searched for trunks
 MIN_TRUNK_VOXELS = 6
 MIN_TRUNK_SPLIT_M = 0.10  # trunks closer than this (centre to centre) cannot be told apart
-GROW_LINK_M = 0.08  # voxels this close are joined when growing a split cluster's trunks (4 voxels: bridges small gaps)
 PAIR_M = 0.35  # trunks closer than this are a pair (two stocks grown close together)
 FRAGMENT_LIFT_M = 0.20  # a cluster whose lowest point is this far above the ground line is a fragment
 ROW_BAND_M = 0.6  # clusters farther than this from the row's plane belong to another row (seen behind it)
@@ -155,37 +152,8 @@ class Cluster:
     flags: list[str]
 
 
-def grow_from_trunks(vox: np.ndarray, trunks: list[np.ndarray]) -> np.ndarray | None:
-    """Each voxel to the trunk it is nearest to *through the wood* (shortest path over neighbouring voxels,
-    all trunks grown at once), so an arm leaning over the neighbour's side stays with its own trunk; None
-    when no voxels are neighbours."""
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import dijkstra
-    from scipy.spatial import cKDTree
-
-    pairs = cKDTree(vox).query_pairs(GROW_LINK_M, output_type="ndarray")
-    if not len(pairs):
-        return None
-    n = len(vox)
-
-    w = np.linalg.norm(vox[pairs[:, 0]] - vox[pairs[:, 1]], axis=1)
-    graph = coo_matrix((np.r_[w, w], (np.r_[pairs[:, 0], pairs[:, 1]], np.r_[pairs[:, 1], pairs[:, 0]])), shape=(n, n)).tocsr()
-    seeds = np.concatenate(trunks)
-    owner = np.concatenate([np.full(len(t), j) for j, t in enumerate(trunks)])
-    dist, _, source = dijkstra(graph, directed=False, indices=seeds, min_only=True, return_predecessors=True)
-    lookup = np.full(n, -1)
-    lookup[seeds] = owner
-    part = np.where(np.isfinite(dist), lookup[np.maximum(source, 0)], -1)
-    cut_off = part < 0  # pieces of arm the leaves cut off: they go with the nearest grown voxel
-    if cut_off.any():
-        grown = np.nonzero(~cut_off)[0]
-        part[cut_off] = part[grown[cKDTree(vox[grown]).query(vox[cut_off])[1]]]
-    return part
-
-
 def split_clusters(vox: np.ndarray, labels: np.ndarray, s: np.ndarray) -> list[Cluster]:
-    """DBSCAN clusters, those holding several trunks split between them: each voxel goes to the trunk it is
-    joined to by the shortest path (``grow_from_trunks``), else at the midpoints along the row."""
+    """DBSCAN clusters, those holding several trunks split at the midpoints between them."""
     out: list[Cluster] = []
     for k in range(labels.max() + 1 if len(labels) else 0):
         idx = np.nonzero(labels == k)[0]
@@ -196,9 +164,10 @@ def split_clusters(vox: np.ndarray, labels: np.ndarray, s: np.ndarray) -> list[C
             out.append(Cluster(idx, 1, []))
             continue
         pos = np.array([t[0] for t in trunks])
-        part = grow_from_trunks(vox[idx], [t[1] for t in trunks])
-        if part is None:
-            part = np.searchsorted(0.5 * (pos[1:] + pos[:-1]), s[idx])
+        # cut at the midpoints: growing each trunk through the voxels followed the wood better (a close
+        # pair's centroids 7-8 cm off -> 5 cm) but split leafy trunks differently on two dates, and the
+        # registration then swapped a pair's identities; the same cut on both dates keeps them
+        part = np.searchsorted(0.5 * (pos[1:] + pos[:-1]), s[idx])
         for j in range(len(trunks)):
             members = idx[part == j]
             if len(members) == 0:

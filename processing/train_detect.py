@@ -277,16 +277,19 @@ def _import_torch() -> Any:
 
 
 def predict(net: Any, images: np.ndarray, batch: int = 16) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(prob [N, h, w], centre [N, h, w], offset [N, 2, h, w] pixels) of uint8 images, torch net in eval mode."""
+    """(prob [N, h, w], centre [N, h, w], offset [N, 2, h, w] pixels) of uint8 images, torch net in eval
+    mode, each averaged with its mirror's as the exported contract's ``flip_average`` has the detector do."""
     torch = _import_torch()
     net.eval()
     probs, centers, offsets = [], [], []
     with torch.no_grad():
         for i in range(0, len(images), batch):
-            y = net(torch.from_numpy(to_input(images[i : i + batch])))
-            probs.append(torch.sigmoid(y[:, 0]).numpy())
-            centers.append(y[:, 1].clamp(0, 1).numpy())
-            offsets.append((y[:, 2:4] * OFFSET_SCALE).numpy())
+            x = torch.from_numpy(to_input(images[i : i + batch]))
+            y, m = net(x), net(torch.flip(x, dims=[3])).flip(dims=[3])
+            m[:, 2] = -m[:, 2]  # a mirrored offset's dx points the other way
+            probs.append(0.5 * (torch.sigmoid(y[:, 0]) + torch.sigmoid(m[:, 0])).numpy())
+            centers.append(0.5 * (y[:, 1].clamp(0, 1) + m[:, 1].clamp(0, 1)).numpy())
+            offsets.append((0.5 * (y[:, 2:4] + m[:, 2:4]) * OFFSET_SCALE).numpy())
     return np.concatenate(probs), np.concatenate(centers), np.concatenate(offsets)
 
 
@@ -382,7 +385,7 @@ def _contract(cfg: TrainConfig, threshold: float, center_threshold: float, descr
         width=cfg.width, height=cfg.height, channels="RGB", mean=MEAN, std=STD, layout="NCHW",
         output="probability", resize="resize", threshold=threshold, min_instance_px=cfg.min_instance_px,
         max_batch=8, probability_output="prob", center_output="center", offset_output="offset",
-        center_threshold=center_threshold, center_nms_px=7, max_instances=64,
+        center_threshold=center_threshold, center_nms_px=7, max_instances=64, flip_average=True,
         name=f"vinemap-stock-unet{cfg.base}-{cfg.width}x{cfg.height}", description=description,
     )  # fmt: skip
 

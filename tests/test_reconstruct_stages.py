@@ -217,19 +217,6 @@ def test_stocks_are_split_flagged_and_ordered() -> None:
         stocks.make_stocks(np.zeros((0, 3)))
 
 
-def test_an_arm_leaning_over_the_neighbour_stays_with_its_trunk() -> None:
-    """A pair 0.24 m apart whose left stock's arm reaches 0.4 m to the right, over the neighbour's head:
-    a cut at the midpoint gave the neighbour most of that arm; grown along the wood, it stays home."""
-    rng = np.random.default_rng(4)
-    left = _stock(rng, 4.0, height=0.6, arms=(0.0, 0.4))
-    right = _stock(rng, 4.24, height=0.4, arms=(0.0, 0.0))
-    recs, _, _, _, _ = stocks.make_stocks(np.concatenate([left, right]), voxel_m=0.02, eps_m=0.30)
-    assert len(recs) == 2 and all("pair" in r.flags for r in recs)
-    for rec, pts in zip(recs, (left, right), strict=True):
-        truth = stocks.side_centroid(stocks.voxel_downsample(pts, 0.02)[0], np.array([1.0, 0.0, 0.0]))
-        assert np.linalg.norm(np.asarray(rec.centroid) - truth) < 0.03, (rec.centroid, truth)
-
-
 def test_side_centroid_ignores_how_deep_a_trunk_is_reconstructed() -> None:
     """A trunk reconstructed as a flat strip or as its full front half has the same centroid."""
     rng = np.random.default_rng(1)
