@@ -195,7 +195,9 @@ def _fill_gaps(
 
 def _confirmed(fit: IcpResult, params: AssignParams) -> bool:
     if fit.fitness >= params.partial_fitness and fit.coverage >= params.partial_coverage:
-        return True
+        return True  # the target saw this stock in part
+    if fit.coverage >= params.seen_in_part_coverage and fit.fitness >= params.seen_in_part_fitness:
+        return True  # the reference did
     return fit.fitness >= params.min_fitness and fit.coverage >= params.min_coverage
 
 

@@ -45,7 +45,9 @@ class AssignParams:
     min_fitness: float = 0.3  # ICP must then find this share of the target stock's points on the reference...
     min_coverage: float = 0.55  # ...and reach this share of the reference stock's points, or no match...
     partial_fitness: float = 0.7  # ...unless this share of its points lie on the reference stock: then it is
-    partial_coverage: float = 0.4  # the same wood partly seen (leaves, a weak mask) and this coverage will do
+    partial_coverage: float = 0.4  # the same wood partly seen (leaves, a weak mask) and this coverage will do;
+    seen_in_part_coverage: float = 0.8  # or the other way: it covers this much of a reference stock that
+    seen_in_part_fitness: float = 0.2  # the reference saw only in part, so fewer of its points land on it
 
 
 @dataclass(frozen=True)

@@ -353,3 +353,18 @@ def test_a_stock_seen_only_in_part_keeps_its_identity(clean_row) -> None:
     strict = AssignParams(partial_fitness=1.01)  # the coverage rule alone refuses it
     refused = register(ref.points, ref.stock_id, tgt.points[keep], tgt.stock_id[keep], params=strict)
     assert {t["id"]: t for t in refused["target"]}[sid]["match"] is None
+
+
+def test_a_stock_the_reference_saw_only_in_part_keeps_its_identity(clean_row) -> None:
+    """The reference saw only the lower 30 % of one stock: the whole target stock covers it, though few of
+    the target's points land on it."""
+    ref, tgt, truth = clean_row
+    sid = int(np.unique(tgt.stock_id)[6])
+    rid = truth.reference_ids[sid][0]
+    own = ref.stock_id == rid
+    keep = ~own | (ref.points[:, 2] <= np.percentile(ref.points[own, 2], 30))
+    result = register(ref.points[keep], ref.stock_id[keep], tgt.points, tgt.stock_id)
+    assert {t["id"]: t for t in result["target"]}[sid]["match"] == rid
+    strict = AssignParams(seen_in_part_coverage=1.01, partial_fitness=1.01)
+    refused = register(ref.points[keep], ref.stock_id[keep], tgt.points, tgt.stock_id, params=strict)
+    assert {t["id"]: t for t in refused["target"]}[sid]["match"] is None
