@@ -243,7 +243,6 @@ class Travel:
     distance_m: float
     sigma_m: float
     steps: np.ndarray | None = None
-    names: tuple[str, ...] = ()  # the images of ``centres``
     per_step_m: np.ndarray | None = None  # (N - 1,) distance of each step, NaN where unknown
 
 
@@ -427,8 +426,7 @@ def travel_of(ctx: StageContext, rec: Any, summary: dict[str, Any]) -> Travel | 
     if dist is None or dist < 1.0:
         return None
     sigma = max(TRAVEL_REL_SIGMA * dist, 0.02)
-    names = tuple(c["rgb"] for c in order)
-    return Travel(np.array([centres[n] for n in names]), dist, sigma, kept, names, per_step_m)
+    return Travel(np.array([centres[c["rgb"]] for c in order]), dist, sigma, kept, per_step_m)
 
 
 # -- the stage --------------------------------------------------------------------------------------------

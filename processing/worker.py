@@ -1,8 +1,9 @@
 """The post-run worker: every closed acquisition is processed without anyone asking.
 
 One loop per process, plus a thread following the row being recorded (``processing.live``): queue jobs
-for closed acquisitions, claim one, prepare its folder from the logbook (``ingest``), run the stages (``processing.pipeline``) with progress and timings in the logbook, then write
-the results back (``processing.publish``). A killed worker's job is requeued on restart and resumes at the
+for closed acquisitions, claim one, prepare its folder from the logbook (``ingest``), run the stages
+(``processing.pipeline``) with progress and timings in the logbook, then write the results back
+(``processing.publish``). A killed worker's job is requeued on restart and resumes at the
 first stage whose output is missing; a failing job is retried with back-off, then marked failed with its
 error.
 """
