@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import shutil
+import threading
 from pathlib import Path
 
 import pytest
@@ -117,3 +118,35 @@ def test_a_restarted_follower_goes_on_where_the_database_stops(small_pass: Path,
         assert _stored(settings, rec.uuid) == names[:6]
     finally:
         book.close()
+
+
+def test_the_worker_runs_the_follower_beside_its_loop(small_pass: Path, tmp_path: Path) -> None:
+    """`vinemap worker run`'s loop: the follower thread extracts the row being recorded, and stops with it."""
+    import time
+
+    from processing.worker import Worker, WorkerConfig
+
+    settings = ProcessingSettings(work_dir=tmp_path / "work", camera=small_pass / "camera.json", poll_s=0.1)  # type: ignore[call-arg]
+    book = Logbook(tmp_path / "logbook.sqlite")
+    worker = Worker(WorkerConfig(logbook=tmp_path / "logbook.sqlite", data_dir=tmp_path / "data", settings=settings), book)
+    loop = threading.Thread(target=worker.run_forever)
+    try:
+        rec = _Recording(book, small_pass, tmp_path / "data")
+        for seq in range(3):
+            rec.trigger(seq)
+            rec.download(seq)
+        loop.start()
+        db = work_dir_of(settings, rec.uuid) / "sfm" / "database.db"
+        deadline = time.monotonic() + 120
+        while not (db.is_file() and len(_stored(settings, rec.uuid)) == 3):  # a condition, polled
+            assert time.monotonic() < deadline and loop.is_alive(), "the follower did not extract the row"
+            worker.stopping.wait(0.2)
+        # interrupted rows queue no job: the worker only lets go of it
+        book.execute("UPDATE acquisitions SET state='interrupted' WHERE id=?", (rec.id,)).result()
+    finally:
+        worker.stopping.set()
+        loop.join(60)
+        worker.close()
+        book.close()
+    assert not loop.is_alive()
+    assert _stored(settings, rec.uuid) == [c["rgb"] for c in rec.captures[:3]]
