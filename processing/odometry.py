@@ -14,13 +14,17 @@ triangulates with the corrected baselines.
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
+logger = logging.getLogger(__name__)
+
 SMOOTH_M = 1.0  # Gaussian smoothing of the correction along the row: SfM drift is slow, odometry steps jitter
 MIN_CAMERAS = 6
+MAX_SHIFT_REL = 0.01  # a correction beyond 1 % of the row's length (min 15 cm) is the odometry's fault, not SfM's
 
 
 @dataclass(frozen=True)
@@ -42,7 +46,8 @@ class AlongTrackWarp:
 def along_track_warp(centres: np.ndarray, travelled: np.ndarray, *, smooth_m: float = SMOOTH_M) -> AlongTrackWarp | None:
     """``centres`` (N, 3) georeferenced camera centres in capture order; ``travelled`` (N - 1,) metres per
     step from the odometry, NaN where unknown (that step keeps the model's own length). None when the
-    cameras do not move forward along one axis (reversing, a turn) or are too few."""
+    cameras do not move forward along one axis (reversing, a turn) or are too few, or when the correction
+    would exceed ``MAX_SHIFT_REL`` of the row (odometry from jittery positions, a slipping wheel)."""
     C = np.asarray(centres, float).reshape(-1, 3)
     steps = np.asarray(travelled, float).reshape(-1)
     if len(C) < MIN_CAMERAS or len(steps) != len(C) - 1:
@@ -60,7 +65,13 @@ def along_track_warp(centres: np.ndarray, travelled: np.ndarray, *, smooth_m: fl
     e = D - s
     w = np.exp(-0.5 * ((s[:, None] - s[None, :]) / smooth_m) ** 2)
     e = (w @ e) / w.sum(axis=1)
-    return AlongTrackWarp(C[0].copy(), d, s, e - e.mean())
+    e -= e.mean()
+    limit = max(0.15, MAX_SHIFT_REL * float(s[-1]))
+    if np.abs(e).max() > limit:
+        logger.warning("odometry: a %.2f m correction along the row is not SfM drift; the spacing is left as is",
+                       float(np.abs(e).max()))  # fmt: skip
+        return None
+    return AlongTrackWarp(C[0].copy(), d, s, e)
 
 
 def apply_to_model(rec: Any, warp: AlongTrackWarp) -> None:

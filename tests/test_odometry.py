@@ -42,6 +42,9 @@ def test_no_warp_for_a_pass_that_does_not_go_forward() -> None:
     assert along_track_warp(back_and_forth, np.full(19, 0.5)) is None
     assert along_track_warp(truth[:4], np.full(3, 0.5)) is None  # too few cameras
     assert along_track_warp(truth, np.full(5, 0.5)) is None  # steps do not match the cameras
+    jittery = np.full(19, 0.5)
+    jittery[5:9] = 1.5  # odometry from metre-grade positions: 4 m too much over 10 m
+    assert along_track_warp(truth, jittery) is None
 
 
 def test_apply_to_model_moves_cameras_and_points_keeping_orientation() -> None:
