@@ -243,19 +243,6 @@ def prior_plane(view: View, mask: np.ndarray, plane: tuple[np.ndarray, float] | 
     return np.array([0.0, 0.0, 1.0]), depth
 
 
-def prior_depth(view: View, mask: np.ndarray, plane: tuple[np.ndarray, float] | None) -> np.ndarray:
-    """Per-pixel depth of the prior plane (non-positive or far depths clipped to ``MAX_DEPTH_M``)."""
-    h, w = mask.shape
-    n_cam, d = prior_plane(view, mask, plane)
-    Ki = np.linalg.inv(view.K)
-    cx = Ki[0, 0] * np.arange(w) + Ki[0, 2]  # rays (x, y, 1) of the pixel centres
-    cy = Ki[1, 1] * np.arange(h) + Ki[1, 2]
-    den = n_cam[0] * cx[None, :] + n_cam[1] * cy[:, None] + n_cam[2]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        z = d / den
-    return np.where((z > 0.05) & (z < MAX_DEPTH_M), z, MAX_DEPTH_M).astype(np.float32)
-
-
 _MAPS: dict[tuple[Any, ...], tuple[np.ndarray, np.ndarray]] = {}
 
 

@@ -285,11 +285,16 @@ def similarity_fit(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray,
     return s, R, md - s * R @ ms
 
 
+def camera_pairs(cameras: dict[str, Any], truth: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
+    """(reconstructed, true) centres of the registered cameras, matched by name, (N, 3) each."""
+    tc = {c["name"]: np.array(c["center"], float) for c in truth["cameras"]}
+    named = [c for c in cameras["cameras"] if c.get("registered") and "center" in c and c["name"] in tc]
+    return np.array([c["center"] for c in named], float).reshape(-1, 3), np.array([tc[c["name"]] for c in named]).reshape(-1, 3)
+
+
 def scale_error(cameras: dict[str, Any], truth: dict[str, Any]) -> float:
     """Relative scale error of the reconstruction (camera centres against the true ones): s - 1."""
-    tc = {c["name"]: np.array(c["center"], float) for c in truth["cameras"]}
-    pairs = [(np.array(c["center"], float), tc[c["name"]]) for c in cameras["cameras"] if c.get("registered") and "center" in c and c["name"] in tc]
-    s, _, _ = similarity_fit(np.array([p[0] for p in pairs]), np.array([p[1] for p in pairs]))
+    s, _, _ = similarity_fit(*camera_pairs(cameras, truth))
     return s - 1.0
 
 
@@ -316,12 +321,9 @@ def rigid_residuals(pred: list[dict[str, Any]], truth: TruthCentroids, score: St
 def rigid_from_cameras(cameras: dict[str, Any], truth: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
     """Best rigid transform of the reconstructed camera centres onto the true ones (matched by name): how
     far the whole reconstruction sits from the truth (a metric GNSS pass is metres off, rigidly)."""
-    tc = {c["name"]: np.array(c["center"], float) for c in truth["cameras"]}
-    pairs = [(np.array(c["center"], float), tc[c["name"]]) for c in cameras["cameras"] if c.get("registered") and "center" in c and c["name"] in tc]
-    if len(pairs) < 3:
+    src, dst = camera_pairs(cameras, truth)
+    if len(src) < 3:
         raise ValueError("fewer than 3 registered cameras")
-    src = np.array([p[0] for p in pairs])
-    dst = np.array([p[1] for p in pairs])
     return rigid_fit(src, dst)
 
 
@@ -338,13 +340,14 @@ def moved(pred: list[dict[str, Any]], R: np.ndarray, t: np.ndarray) -> list[dict
 
 def camera_errors(cameras: dict[str, Any], truth: dict[str, Any]) -> dict[str, float]:
     """Registered share and position errors of the cameras (georef cameras.json vs truth.json)."""
-    tc = {c["name"]: np.array(c["center"], float) for c in truth["cameras"]}
-    errs = [np.linalg.norm(np.array(c["center"]) - tc[c["name"]]) for c in cameras["cameras"] if c.get("registered") and "center" in c and c["name"] in tc]
+    src, dst = camera_pairs(cameras, truth)
+    errs = np.linalg.norm(src - dst, axis=1)
     reg = sum(1 for c in cameras["cameras"] if c.get("registered"))
+    images = len(truth["cameras"])
     return {
-        "images": len(tc),
+        "images": images,
         "registered": reg,
-        "registered_share": round(reg / max(1, len(tc)), 4),
-        "camera_err_median_m": round(float(np.median(errs)), 4) if errs else float("nan"),
-        "camera_err_p95_m": round(float(np.percentile(errs, 95)), 4) if errs else float("nan"),
+        "registered_share": round(reg / max(1, images), 4),
+        "camera_err_median_m": round(float(np.median(errs)), 4) if len(errs) else float("nan"),
+        "camera_err_p95_m": round(float(np.percentile(errs, 95)), 4) if len(errs) else float("nan"),
     }

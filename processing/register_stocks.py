@@ -14,6 +14,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.ndimage import gaussian_filter
 
+from processing.stocks import cell_means
+
 logger = logging.getLogger(__name__)
 
 CELL_M = 0.04  # descriptor cell
@@ -114,12 +116,7 @@ def cluster_stocks(
     if len(points) == 0:
         return np.zeros(0, dtype=np.int64)
     local = points - points.mean(axis=0)
-    key = np.floor(local / voxel_m).astype(np.int64)
-    _, first, inverse = np.unique(key, axis=0, return_index=True, return_inverse=True)
-    inverse = inverse.reshape(-1)
-    sums = np.zeros((len(first), 3))
-    np.add.at(sums, inverse, local)
-    centres = sums / np.bincount(inverse, minlength=len(first))[:, None]
+    centres, inverse, _ = cell_means(local, np.floor(local / voxel_m).astype(np.int64))
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(centres))
     vox_labels = np.asarray(pcd.cluster_dbscan(eps=eps_m, min_points=min_points), dtype=np.int64)
     n = int(vox_labels.max()) + 1 if len(vox_labels) else 0

@@ -335,10 +335,15 @@ class _Recent:
     unit: np.ndarray  # (N, 128) float32 unit descriptors
     points: np.ndarray  # (N, 2) float64 native pixel coordinates
 
+    @classmethod
+    def of(cls, image_id: int, keypoints: np.ndarray, descriptors: np.ndarray) -> _Recent:
+        return cls(image_id, unit_descriptors(descriptors), np.asarray(keypoints)[:, :2].astype(np.float64))
+
 
 class FeatureStore:
-    """A COLMAP database filled one image at a time: features, pose prior, matches with the previous
-    ``options.overlap`` images, two-view geometry. Safe to reopen (images already in it are skipped)."""
+    """A COLMAP database filled one image at a time (``commit`` of its ``extract``-ed features): features,
+    pose prior, matches with the previous ``options.overlap`` images, two-view geometry. Safe to reopen
+    (images already in it are skipped; the last ones are matched with the next)."""
 
     def __init__(self, db_path: Path, camera: Calibration | None, options: SfmOptions, *, native: tuple[int, int] | None = None):
         import pycolmap
@@ -349,7 +354,7 @@ class FeatureStore:
         self.db = pycolmap.Database.open(str(self.db_path))
         self.calibration = camera
         self._recent: deque[_Recent] = deque(maxlen=max(1, options.overlap))
-        self.seconds: dict[str, float] = {"extract": 0.0, "match": 0.0}
+        self.seconds: dict[str, float] = {"match": 0.0}
         self._tvg = pycolmap.TwoViewGeometryOptions()
         self._tvg.min_num_inliers = options.min_inliers
         self._tvg.ransac.random_seed = options.seed
@@ -373,16 +378,6 @@ class FeatureStore:
 
     def names(self) -> list[str]:
         return list(self._names)
-
-    def add(self, path: Path, prior: Prior | None = None) -> int:
-        """Extract, store and match one image (driving order); returns its image id."""
-        path = Path(path)
-        if path.name in self._names:
-            return self._names[path.name]
-        t0 = time.perf_counter()
-        feats = extract(path, self.options)
-        self.seconds["extract"] += time.perf_counter() - t0
-        return self.commit(feats, prior)
 
     def commit(self, feats: Features, prior: Prior | None = None) -> int:
         """Store and match one image's features (driving order); returns its image id."""
@@ -411,7 +406,7 @@ class FeatureStore:
         if prior is not None:
             self._write_prior(image, prior)
         self._names[feats.name] = image_id
-        cur = _Recent(image_id, unit_descriptors(feats.descriptors), feats.keypoints[:, :2].astype(np.float64))
+        cur = _Recent.of(image_id, feats.keypoints, feats.descriptors)
         for prev in self._recent:
             self._match(prev, cur)
         self._recent.append(cur)
@@ -455,9 +450,9 @@ class FeatureStore:
         """On reopening (a row followed live, a resumed stage), the last images stored are the next one's
         neighbours: without them the chain of matches would break where the store was closed."""
         for image_id in sorted(self._names.values())[-max(1, self.options.overlap) :]:
-            keypoints = self.db.read_keypoints(image_id)
-            descriptors = self.db.read_descriptors(image_id).data
-            self._recent.append(_Recent(image_id, unit_descriptors(descriptors), keypoints[:, :2].astype(np.float64)))
+            self._recent.append(
+                _Recent.of(image_id, self.db.read_keypoints(image_id), self.db.read_descriptors(image_id).data)
+            )
 
     def _ensure_camera(self, native: tuple[int, int]) -> None:
         import pycolmap

@@ -11,8 +11,8 @@
    is a ``fragment``: listed apart, attached to the nearest stock's record, never counted as a stock.
 5. Stocks are ordered along the row axis (the camera track's direction) and numbered from 1.
 
-Descriptors per stock: centroid (of its side view: ``side_centroid``), base point (foot of the trunk), height above the
-base, principal axis, dense point count, extent along the row, flags.
+Descriptors per stock: centroid (of its side view: ``side_centroid``), base point (foot of the trunk),
+height above the base, principal axis, dense point count, extent along the row, flags.
 
 Output ``work_dir/stocks/``: ``stocks.ply`` (voxel points in the geo CRS, double, ``stock_id`` per point)
 and ``stocks.json`` (written last).
@@ -65,14 +65,19 @@ class StockRecord:
 
 
 # -- geometry helpers -------------------------------------------------------------------------------------
-def voxel_downsample(points: np.ndarray, voxel: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(voxel centroids (M,3), voxel index of each point (N,), points per voxel (M,))."""
-    keys = np.floor(points / voxel).astype(np.int64)
+def cell_means(points: np.ndarray, keys: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Points grouped by their integer cell ``keys`` (N, k): (mean point per cell (M, 3), cell of each
+    point (N,), points per cell (M,))."""
     _, inverse, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
     inverse = inverse.ravel()
     sums = np.zeros((len(counts), 3))
     np.add.at(sums, inverse, points)
     return sums / counts[:, None], inverse, counts
+
+
+def voxel_downsample(points: np.ndarray, voxel: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(voxel centroids (M,3), voxel index of each point (N,), points per voxel (M,))."""
+    return cell_means(points, np.floor(points / voxel).astype(np.int64))
 
 
 def dbscan(points: np.ndarray, eps: float, min_points: int) -> np.ndarray:
@@ -103,11 +108,7 @@ def side_centroid(points: np.ndarray, along: np.ndarray, cell: float = 0.02) -> 
     in depth than the truth surface while arms have one either way."""
     P = np.asarray(points, float).reshape(-1, 3)
     keys = np.floor(np.column_stack([P @ np.asarray(along, float), P[:, 2]]) / cell).astype(np.int64)
-    _, inverse = np.unique(keys, axis=0, return_inverse=True)
-    inverse = inverse.ravel()
-    sums = np.zeros((inverse.max() + 1, 3))
-    np.add.at(sums, inverse, P)
-    return (sums / np.bincount(inverse)[:, None]).mean(axis=0)
+    return cell_means(P, keys)[0].mean(axis=0)
 
 
 def principal_axis(points: np.ndarray) -> np.ndarray:

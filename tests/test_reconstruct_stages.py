@@ -162,8 +162,12 @@ def test_flow_points_of_a_textured_board_lie_on_it() -> None:
 def test_row_plane_and_prior_depth() -> None:
     K = np.array([[250.0, 0, 159.5], [0, 250.0, 119.5], [0, 0, 1]])
     v = _view("a", np.zeros(3), K)
-    z = dense.prior_depth(v, np.ones((240, 320), bool), (np.array([0.0, 1.0, 0.0]), 1.5))
-    assert z[120, 160] == pytest.approx(1.5, abs=1e-6) and z[0, 0] == pytest.approx(1.5, abs=1e-6)
+    n_cam, d = dense.prior_plane(v, np.ones((240, 320), bool), (np.array([0.0, 1.0, 0.0]), 1.5))
+
+    def depth(u: float, w: float) -> float:  # where the pixel's ray meets the prior plane
+        return float(d / (n_cam @ np.linalg.inv(K) @ np.array([u, w, 1.0])))
+
+    assert depth(160, 120) == pytest.approx(1.5, abs=1e-6) and depth(0, 0) == pytest.approx(1.5, abs=1e-6)
 
 
 # -- stocks ---------------------------------------------------------------------------------------------
