@@ -18,3 +18,17 @@ def fixtures() -> Path:
 @pytest.fixture
 def logbook_path(tmp_path: Path) -> Path:
     return tmp_path / "logbook.sqlite"
+
+
+@pytest.fixture(scope="session")
+def small_pass(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A 4.5 m row of 4 stocks (one more row behind it), 12 captures at 640x480, RTK GNSS; rendered once per
+    session and only read by the tests."""
+    from sim.acquire import PassOptions, render_pass
+    from sim.world import WorldParams, generate_world
+
+    root = tmp_path_factory.mktemp("small")
+    world = generate_world(WorldParams(seed=5, rows=2, length_m=4.5, pair_rate=0.0, gap_rate=0.0))
+    world.save(root / "world" / "world.json")
+    return render_pass(root / "world" / "world.json", "1", "reference", 3, root / "pass", width=640, height=480,
+                       options=PassOptions(stops=0, workers=2))

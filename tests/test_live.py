@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import shutil
 import threading
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -13,18 +14,6 @@ from logbook import Logbook, jobs
 from processing.ingest import work_dir_of
 from processing.live import Follower
 from processing.settings import ProcessingSettings
-
-
-@pytest.fixture(scope="module")
-def small_pass(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    from sim.acquire import PassOptions, render_pass
-    from sim.world import WorldParams, generate_world
-
-    root = tmp_path_factory.mktemp("live")
-    world = generate_world(WorldParams(seed=5, rows=2, length_m=3.0, pair_rate=0.0, gap_rate=0.0))
-    world.save(root / "world" / "world.json")
-    return render_pass(root / "world" / "world.json", "1", "reference", 3, root / "pass", width=480, height=360,
-                       options=PassOptions(stops=0, workers=2))  # fmt: skip
 
 
 class _Recording:
@@ -54,6 +43,12 @@ class _Recording:
                           (f"{self.uuid}/{name}", self.capture_ids[seq])).result()  # fmt: skip
         self.book.execute("UPDATE captures SET state='downloaded' WHERE id=?", (self.capture_ids[seq],)).result()
 
+    def capture(self, *seqs: int) -> None:
+        """Triggered and downloaded."""
+        for seq in seqs:
+            self.trigger(seq)
+            self.download(seq)
+
     def fail(self, seq: int) -> None:
         self.book.execute("UPDATE captures SET state='failed' WHERE id=?", (self.capture_ids[seq],)).result()
 
@@ -71,70 +66,63 @@ def _stored(settings: ProcessingSettings, uuid: str) -> list[str]:
         db.close()
 
 
-def test_follower_extracts_in_capture_order_and_lets_go_at_close(small_pass: Path, tmp_path: Path) -> None:
-    settings = ProcessingSettings(work_dir=tmp_path / "work", camera=small_pass / "camera.json")  # type: ignore[call-arg]
+@pytest.fixture
+def live(small_pass: Path, tmp_path: Path) -> Iterator[tuple[ProcessingSettings, _Recording]]:
+    """The settings of a worker and an acquisition being recorded into its logbook (closed at the end)."""
+    settings = ProcessingSettings(work_dir=tmp_path / "work", camera=small_pass / "camera.json", poll_s=0.1)  # type: ignore[call-arg]
     book = Logbook(tmp_path / "logbook.sqlite")
     try:
-        rec = _Recording(book, small_pass, tmp_path / "data")
-        follower = Follower(tmp_path / "logbook.sqlite", tmp_path / "data", settings)
-        names = [c["rgb"] for c in rec.captures]
-        for seq in range(4):
-            rec.trigger(seq)
-            rec.download(seq)
-        assert follower.poll() == 4
-        rec.trigger(4)  # announced, not downloaded yet
-        rec.trigger(5)
-        rec.download(5)
-        assert follower.poll() == 0  # 5 waits for 4: each image is matched with the ones before it
-        rec.fail(4)  # the camera lost it
-        assert follower.poll() == 1
-        rec.trigger(6)
-        rec.download(6)
-        rec.close()
-        assert follower.poll() == 0  # closed: the live row is drained and closed, 6 is the job's
-        assert _stored(settings, rec.uuid) == names[:4] + [names[5]]
+        yield settings, _Recording(book, small_pass, tmp_path / "data")
     finally:
         book.close()
 
 
-def test_a_restarted_follower_goes_on_where_the_database_stops(small_pass: Path, tmp_path: Path) -> None:
-    settings = ProcessingSettings(work_dir=tmp_path / "work", camera=small_pass / "camera.json")  # type: ignore[call-arg]
-    book = Logbook(tmp_path / "logbook.sqlite")
-    try:
-        rec = _Recording(book, small_pass, tmp_path / "data")
-        names = [c["rgb"] for c in rec.captures]
-        first = Follower(tmp_path / "logbook.sqlite", tmp_path / "data", settings)
-        for seq in range(3):
-            rec.trigger(seq)
-            rec.download(seq)
-        assert first.poll() == 3
-        first.release()  # the worker stopped mid-row
-        for seq in range(3, 6):
-            rec.trigger(seq)
-            rec.download(seq)
-        second = Follower(tmp_path / "logbook.sqlite", tmp_path / "data", settings)
-        assert second.poll() == 3  # the three new ones; the stored ones are not extracted again
-        second.release(rec.id)
-        assert _stored(settings, rec.uuid) == names[:6]
-    finally:
-        book.close()
+def _follower(settings: ProcessingSettings, rec: _Recording) -> Follower:
+    return Follower(rec.book.path, rec.data_dir, settings)
 
 
-def test_the_worker_runs_the_follower_beside_its_loop(small_pass: Path, tmp_path: Path) -> None:
+def test_follower_extracts_in_capture_order_and_lets_go_at_close(live: tuple[ProcessingSettings, _Recording]) -> None:
+    settings, rec = live
+    follower = _follower(settings, rec)
+    names = [c["rgb"] for c in rec.captures]
+    rec.capture(0, 1, 2, 3)
+    assert follower.poll() == 4
+    rec.trigger(4)  # announced, not downloaded yet
+    rec.capture(5)
+    assert follower.poll() == 0  # 5 waits for 4: each image is matched with the ones before it
+    rec.fail(4)  # the camera lost it
+    assert follower.poll() == 1
+    rec.capture(6)
+    rec.close()
+    assert follower.poll() == 0  # closed: the live row is drained and closed, 6 is the job's
+    assert _stored(settings, rec.uuid) == names[:4] + [names[5]]
+
+
+def test_a_restarted_follower_goes_on_where_the_database_stops(live: tuple[ProcessingSettings, _Recording]) -> None:
+    settings, rec = live
+    names = [c["rgb"] for c in rec.captures]
+    first = _follower(settings, rec)
+    rec.capture(0, 1, 2)
+    assert first.poll() == 3
+    first.release()  # the worker stopped mid-row
+    rec.capture(3, 4, 5)
+    second = _follower(settings, rec)
+    assert second.poll() == 3  # the three new ones; the stored ones are not extracted again
+    second.release(rec.id)
+    assert _stored(settings, rec.uuid) == names[:6]
+
+
+def test_the_worker_runs_the_follower_beside_its_loop(live: tuple[ProcessingSettings, _Recording]) -> None:
     """`vinemap worker run`'s loop: the follower thread extracts the row being recorded, and stops with it."""
     import time
 
     from processing.worker import Worker, WorkerConfig
 
-    settings = ProcessingSettings(work_dir=tmp_path / "work", camera=small_pass / "camera.json", poll_s=0.1)  # type: ignore[call-arg]
-    book = Logbook(tmp_path / "logbook.sqlite")
-    worker = Worker(WorkerConfig(logbook=tmp_path / "logbook.sqlite", data_dir=tmp_path / "data", settings=settings), book)
+    settings, rec = live
+    worker = Worker(WorkerConfig(logbook=rec.book.path, data_dir=rec.data_dir, settings=settings), rec.book)
     loop = threading.Thread(target=worker.run_forever)
     try:
-        rec = _Recording(book, small_pass, tmp_path / "data")
-        for seq in range(3):
-            rec.trigger(seq)
-            rec.download(seq)
+        rec.capture(0, 1, 2)
         loop.start()
         db = work_dir_of(settings, rec.uuid) / "sfm" / "database.db"
         deadline = time.monotonic() + 120
@@ -142,11 +130,10 @@ def test_the_worker_runs_the_follower_beside_its_loop(small_pass: Path, tmp_path
             assert time.monotonic() < deadline and loop.is_alive(), "the follower did not extract the row"
             worker.stopping.wait(0.2)
         # interrupted rows queue no job: the worker only lets go of it
-        book.execute("UPDATE acquisitions SET state='interrupted' WHERE id=?", (rec.id,)).result()
+        rec.book.execute("UPDATE acquisitions SET state='interrupted' WHERE id=?", (rec.id,)).result()
     finally:
         worker.stopping.set()
         loop.join(60)
         worker.close()
-        book.close()
     assert not loop.is_alive()
     assert _stored(settings, rec.uuid) == [c["rgb"] for c in rec.captures[:3]]

@@ -1,4 +1,4 @@
-"""The reconstruction chain end to end: a small synthetic pass (rendered once here), the CLI, real photos."""
+"""The reconstruction chain end to end: a small synthetic pass (``small_pass``, conftest), the CLI, real photos."""
 
 from __future__ import annotations
 
@@ -16,19 +16,6 @@ from processing.context import StageContext, StageError
 from processing.plyio import read_ply
 from processing.reconstruct import LiveRow, process_acquisition
 from processing.settings import ProcessingSettings
-
-
-@pytest.fixture(scope="module")
-def small_pass(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A 4.5 m row of 4 stocks (one more row behind it), 12 captures at 640x480, RTK GNSS."""
-    from sim.acquire import PassOptions, render_pass
-    from sim.world import WorldParams, generate_world
-
-    root = tmp_path_factory.mktemp("small")
-    world = generate_world(WorldParams(seed=5, rows=2, length_m=4.5, pair_rate=0.0, gap_rate=0.0))
-    world.save(root / "world" / "world.json")
-    return render_pass(root / "world" / "world.json", "1", "reference", 3, root / "pass", width=640, height=480,
-                       options=PassOptions(stops=0, workers=2))
 
 
 def _truth_centroids(acq: Path) -> tuple[recon_eval.TruthCentroids, list[int]]:
