@@ -6,7 +6,8 @@
    together) is split: the lower part of the cluster is clustered again at trunk scale; two or more
    trunks standing apart split it at the midpoints between them along the row. Trunks too close to be
    told apart (a pair) keep one stock flagged ``merged``; stocks split from a cluster whose trunks stand
-   closer than ``PAIR_M`` are flagged ``pair``.
+   closer than ``PAIR_M`` are flagged ``pair``, and a pair's centroid is that of the share grown from its
+   trunk through neighbouring voxels (``grow_from_trunks``): a pair's arms cross the midpoint.
 4. A cluster that does not reach down to the ground line of the row (a piece of arm cut off by leaves)
    is a ``fragment``: listed apart, attached to the nearest stock's record, never counted as a stock.
 5. Stocks are ordered along the row axis (the camera track's direction) and numbered from 1.
@@ -40,6 +41,7 @@ TRUNK_ZONE_M = 0.30  # height of the lower part searched for trunks
 MIN_TRUNK_VOXELS = 6
 MIN_TRUNK_SPLIT_M = 0.10  # trunks closer than this (centre to centre) cannot be told apart
 PAIR_M = 0.35  # trunks closer than this are a pair (two stocks grown close together)
+GROW_LINK_M = 0.08  # voxels this close are joined when growing a pair's trunks (4 voxels: bridges small gaps)
 FRAGMENT_LIFT_M = 0.20  # a cluster whose lowest point is this far above the ground line is a fragment
 ROW_BAND_M = 0.6  # clusters farther than this from the row's plane belong to another row (seen behind it)
 
@@ -151,6 +153,34 @@ class Cluster:
     members: np.ndarray  # voxel indices
     trunks: int
     flags: list[str]
+    wood: np.ndarray | None = None  # a pair's stock: voxel indices grown from its trunk, for its centroid
+
+
+def grow_from_trunks(vox: np.ndarray, trunks: list[np.ndarray]) -> np.ndarray | None:
+    """Each voxel to the trunk it is nearest to *through the wood* (shortest path over neighbouring voxels,
+    all trunks grown at once), so an arm leaning over the neighbour's side stays with its own trunk; None
+    when no voxels are neighbours. Pieces cut off by leaves go with the nearest grown voxel."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import dijkstra
+    from scipy.spatial import cKDTree
+
+    pairs = cKDTree(vox).query_pairs(GROW_LINK_M, output_type="ndarray")
+    if not len(pairs):
+        return None
+    n = len(vox)
+    w = np.linalg.norm(vox[pairs[:, 0]] - vox[pairs[:, 1]], axis=1)
+    graph = coo_matrix((np.r_[w, w], (np.r_[pairs[:, 0], pairs[:, 1]], np.r_[pairs[:, 1], pairs[:, 0]])), shape=(n, n)).tocsr()
+    seeds = np.concatenate(trunks)
+    owner = np.concatenate([np.full(len(t), j) for j, t in enumerate(trunks)])
+    dist, _, source = dijkstra(graph, directed=False, indices=seeds, min_only=True, return_predecessors=True)
+    lookup = np.full(n, -1)
+    lookup[seeds] = owner
+    part = np.where(np.isfinite(dist), lookup[np.maximum(source, 0)], -1)
+    cut_off = part < 0
+    if cut_off.any():
+        grown = np.nonzero(~cut_off)[0]
+        part[cut_off] = part[grown[cKDTree(vox[grown]).query(vox[cut_off])[1]]]
+    return part
 
 
 def split_clusters(vox: np.ndarray, labels: np.ndarray, s: np.ndarray) -> list[Cluster]:
@@ -165,17 +195,21 @@ def split_clusters(vox: np.ndarray, labels: np.ndarray, s: np.ndarray) -> list[C
             out.append(Cluster(idx, 1, []))
             continue
         pos = np.array([t[0] for t in trunks])
-        # cut at the midpoints: growing each trunk through the voxels followed the wood better (a close
-        # pair's centroids 7-8 cm off -> 5 cm) but split leafy trunks differently on two dates, and the
-        # registration then swapped a pair's identities; the same cut on both dates keeps them
+        # the stock's points are cut at the midpoints: the same cut on both dates, which the registration
+        # compares (shares grown through the wood split leafy trunks differently on two dates, and a pair's
+        # identities swapped). Stocks 1 m apart rarely reach past the midpoint, but a pair's arms cross
+        # it: a pair's centroid is that of its share grown through the wood (7-8 cm off at the cut -> 5)
         part = np.searchsorted(0.5 * (pos[1:] + pos[:-1]), s[idx])
+        close = np.diff(pos).min() < PAIR_M
+        grown = grow_from_trunks(vox[idx], [t[1] for t in trunks]) if close else None
         for j in range(len(trunks)):
             members = idx[part == j]
             if len(members) == 0:
                 continue
             near = [abs(pos[j] - pos[m]) for m in (j - 1, j + 1) if 0 <= m < len(pos)]
             flags = ["split"] + (["pair"] if near and min(near) < PAIR_M else [])
-            out.append(Cluster(members, 1, flags))
+            wood = idx[grown == j] if grown is not None and "pair" in flags and (grown == j).any() else None
+            out.append(Cluster(members, 1, flags, wood))
     return out
 
 
@@ -239,7 +273,7 @@ def make_stocks(points: np.ndarray, *, voxel_m: float = 0.02, eps_m: float = 0.3
         base = [float(foot[:, 0].mean()), float(foot[:, 1].mean()), zb]
         ss = s[c.members]
         rec = StockRecord(
-            id=0, centroid=side_centroid(P, d, voxel_m).tolist(), base=base, height_m=float(np.percentile(P[:, 2], 99) - zb),
+            id=0, centroid=side_centroid(vox[c.wood] if c.wood is not None else P, d, voxel_m).tolist(), base=base, height_m=float(np.percentile(P[:, 2], 99) - zb),
             axis=principal_axis(P).tolist(), points=npts, voxels=len(P), along_m=float(np.median(ss)),
             extent_along_m=float(np.percentile(ss, 99) - np.percentile(ss, 1)), trunks=c.trunks, flags=list(c.flags),
         )

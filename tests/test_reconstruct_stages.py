@@ -221,6 +221,24 @@ def test_stocks_are_split_flagged_and_ordered() -> None:
         stocks.make_stocks(np.zeros((0, 3)))
 
 
+def test_a_pair_whose_arm_crosses_the_midpoint_keeps_its_centroid() -> None:
+    """A pair 0.24 m apart, the left stock's arm reaching 0.4 m right, over the neighbour's head: the
+    stocks' points are cut at the midpoint (the cut the registration compares on every date), while each
+    centroid is that of the share grown from its trunk through the wood, which keeps the arm home."""
+    rng = np.random.default_rng(4)
+    left = _stock(rng, 4.0, height=0.6, arms=(0.0, 0.4))
+    right = _stock(rng, 4.24, height=0.4, arms=(0.0, 0.0))
+    recs, _, _, vox, ids = stocks.make_stocks(np.concatenate([left, right]), voxel_m=0.02, eps_m=0.30)
+    assert len(recs) == 2 and all("pair" in r.flags for r in recs)
+    along = np.array([1.0, 0.0, 0.0])
+    for rec, pts in zip(recs, (left, right), strict=True):
+        truth = stocks.side_centroid(pts, along)
+        assert np.linalg.norm(np.asarray(rec.centroid) - truth) < 0.03, (rec.centroid, truth)
+    cut = stocks.side_centroid(vox[ids == recs[1].id], along)  # the right stock's points: with the arm's end
+    assert np.linalg.norm(cut - stocks.side_centroid(right, along)) > 0.05
+    assert vox[ids == recs[0].id][:, 0].max() < 4.12 + 0.02 < vox[ids == recs[1].id][:, 0].min() + 0.04
+
+
 def test_side_centroid_ignores_how_deep_a_trunk_is_reconstructed() -> None:
     """A trunk reconstructed as a flat strip or as its full front half has the same centroid."""
     rng = np.random.default_rng(1)
