@@ -188,7 +188,10 @@ def _fill_gaps(
         e = Element(SINGLE, (i,), (j,), ref.anchor[j] - tgt.anchor[i], 0.0)
         fit = fitted.get(e.key) or refine(tgt, ref, e)
         fitted[e.key] = fit
-        if _confirmed(fit, params):
+        # placed by its neighbours, it needs only to cover the stock: a young stock replanted where an old
+        # one died covers its lower trunk only, while a stock the reference saw in part (or this pass split
+        # from its neighbour with more of their wood) holds points the reference stock lacks
+        if _confirmed(fit, params) or fit.coverage >= params.placed_coverage:
             out = before + [e] + after
     return out
 

@@ -48,6 +48,8 @@ class AssignParams:
     partial_coverage: float = 0.4  # the same wood partly seen (leaves, a weak mask) and this coverage will do;
     seen_in_part_coverage: float = 0.8  # or the other way: it covers this much of a reference stock that
     seen_in_part_fitness: float = 0.2  # the reference saw only in part, so fewer of its points land on it
+    placed_coverage: float = 0.6  # a stock left out, lying where its neighbours put the one free reference
+    # stock between them, is that stock when it covers this much of it, however much more wood it holds
 
 
 @dataclass(frozen=True)
