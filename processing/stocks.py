@@ -7,7 +7,9 @@
    trunks standing apart split it at the midpoints between them along the row. Trunks too close to be
    told apart (a pair) keep one stock flagged ``merged``; stocks split from a cluster whose trunks stand
    closer than ``PAIR_M`` are flagged ``pair``, and a pair's centroid is that of the share grown from its
-   trunk through neighbouring voxels (``grow_from_trunks``): a pair's arms cross the midpoint.
+   trunk through neighbouring voxels (``grow_from_trunks``): a pair's arms cross the midpoint. A trunk
+   standing inside another cluster's stretch of the row, on its ground (its top hidden by leaves, its
+   arms joined to the neighbour's cluster), shares that cluster too (``guest_trunks``).
 4. A cluster that does not reach down to the ground line of the row (a piece of arm cut off by leaves)
    is a ``fragment``: listed apart, attached to the nearest stock's record, never counted as a stock.
 5. Stocks are ordered along the row axis (the camera track's direction) and numbered from 1.
@@ -183,33 +185,58 @@ def grow_from_trunks(vox: np.ndarray, trunks: list[np.ndarray]) -> np.ndarray | 
     return part
 
 
-def split_clusters(vox: np.ndarray, labels: np.ndarray, s: np.ndarray) -> list[Cluster]:
-    """DBSCAN clusters, those holding several trunks split at the midpoints between them."""
-    out: list[Cluster] = []
-    for k in range(labels.max() + 1 if len(labels) else 0):
-        idx = np.nonzero(labels == k)[0]
-        if len(idx) < MIN_CLUSTER_VOXELS:
+def split_clusters(vox: np.ndarray, labels: np.ndarray, s: np.ndarray, across: np.ndarray) -> list[Cluster]:
+    """DBSCAN clusters, those holding several trunks split at the midpoints between them. A trunk standing
+    under another cluster's wood (its own top lost in the leaves, so its arms joined the neighbour's
+    cluster: ``guest_trunks``) shares that cluster too, and gets its part of it."""
+    groups = [idx for k in range(labels.max() + 1 if len(labels) else 0)
+              if len(idx := np.nonzero(labels == k)[0]) >= MIN_CLUSTER_VOXELS]  # fmt: skip
+    trunks = [[(pos, idx[m]) for pos, m in find_trunks(vox[idx], s[idx])] for idx in groups]
+    shares: dict[tuple[int, int], list[np.ndarray]] = {}
+    flags: dict[tuple[int, int], list[str]] = {}
+    woods: dict[tuple[int, int], np.ndarray] = {}
+    for g, idx in enumerate(groups):
+        own = [(pos, t, (g, j)) for j, (pos, t) in enumerate(trunks[g])]
+        guests = guest_trunks(g, groups, trunks, vox, s, across)
+        every = sorted(own + guests, key=lambda t: t[0])
+        if len(every) == 1:
+            shares.setdefault((g, 0), []).append(idx)
+            flags.setdefault((g, 0), [])
             continue
-        trunks = find_trunks(vox[idx], s[idx])
-        if len(trunks) == 1:
-            out.append(Cluster(idx, 1, []))
-            continue
-        pos = np.array([t[0] for t in trunks])
+        pos = np.array([t[0] for t in every])
         # the stock's points are cut at the midpoints: the same cut on both dates, which the registration
         # compares (shares grown through the wood split leafy trunks differently on two dates, and a pair's
         # identities swapped). Stocks 1 m apart rarely reach past the midpoint, but a pair's arms cross
         # it: a pair's centroid is that of its share grown through the wood (7-8 cm off at the cut -> 5)
         part = np.searchsorted(0.5 * (pos[1:] + pos[:-1]), s[idx])
-        close = np.diff(pos).min() < PAIR_M
-        grown = grow_from_trunks(vox[idx], [t[1] for t in trunks]) if close else None
-        for j in range(len(trunks)):
+        close = np.diff(pos).min() < PAIR_M and not guests
+        grown = grow_from_trunks(vox[idx], [np.searchsorted(idx, t[1]) for t in every]) if close else None
+        for j, (_, _, key) in enumerate(every):
             members = idx[part == j]
             if len(members) == 0:
                 continue
+            shares.setdefault(key, []).append(members)
             near = [abs(pos[j] - pos[m]) for m in (j - 1, j + 1) if 0 <= m < len(pos)]
-            flags = ["split"] + (["pair"] if near and min(near) < PAIR_M else [])
-            wood = idx[grown == j] if grown is not None and "pair" in flags and (grown == j).any() else None
-            out.append(Cluster(members, 1, flags, wood))
+            flags[key] = sorted(set(flags.get(key, [])) | {"split"} | ({"pair"} if near and min(near) < PAIR_M else set()))
+            if grown is not None and "pair" in flags[key] and (grown == j).any():
+                woods[key] = idx[grown == j]
+    return [Cluster(np.concatenate(parts), 1, flags[key], woods.get(key)) for key, parts in shares.items()]
+
+
+def guest_trunks(g: int, groups: list[np.ndarray], trunks: list[list[tuple[float, np.ndarray]]], vox: np.ndarray,
+                 s: np.ndarray, across: np.ndarray) -> list[tuple[float, np.ndarray, tuple[int, int]]]:
+    """Trunks of other clusters standing within cluster ``g``'s stretch of the row, on its ground and in
+    its row (across the row within ``TRUNK_ZONE_M``): the pieces of arm above them are theirs."""
+    idx = groups[g]
+    lo, hi = np.percentile(s[idx], [1, 99])
+    foot = np.percentile(vox[idx, 2], 1)
+    line = float(np.median(across[idx]))
+    out = []
+    for h, listed in enumerate(trunks):
+        for j, (pos, t) in enumerate(listed):
+            if h != g and lo < pos < hi and abs(np.percentile(vox[t, 2], 1) - foot) < FRAGMENT_LIFT_M \
+                    and abs(float(np.median(across[t])) - line) < TRUNK_ZONE_M:
+                out.append((pos, t, (h, j)))
     return out
 
 
@@ -243,7 +270,7 @@ def make_stocks(points: np.ndarray, *, voxel_m: float = 0.02, eps_m: float = 0.3
     labels = dbscan(vox, eps_m, 5)
     origin, d = row_axis(vox, track)
     s = (vox - origin) @ d
-    clusters = split_clusters(vox, labels, s)
+    clusters = split_clusters(vox, labels, s, (vox - origin) @ np.array([-d[1], d[0], 0.0]))
     other_rows = 0
     if row_plane is not None:
         n, delta = np.asarray(row_plane[0], float), float(row_plane[1])

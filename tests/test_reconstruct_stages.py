@@ -239,6 +239,25 @@ def test_a_pair_whose_arm_crosses_the_midpoint_keeps_its_centroid() -> None:
     assert vox[ids == recs[0].id][:, 0].max() < 4.12 + 0.02 < vox[ids == recs[1].id][:, 0].min() + 0.04
 
 
+def test_a_trunk_whose_arms_joined_the_neighbours_cluster_gets_them_back() -> None:
+    """Leaves hid the top of a trunk, so its arm, 0.4 m above it, joined the neighbour's cluster (its tip
+    0.15 m from the neighbour's arm): the trunk stands inside that cluster's stretch of the row, on its
+    ground, so it shares the cluster and its stock has its arm (not a trunk stump and a 'wide' neighbour)."""
+    rng = np.random.default_rng(5)
+    trunk = _tube(rng, np.array([0.0, 0.0, 0.0]), np.array([0.0, 0.0, 0.4]), 0.045, 3000)
+    arm = _tube(rng, np.array([-0.1, 0.0, 0.8]), np.array([0.4, 0.0, 0.82]), 0.025, 2000)
+    neighbour = _stock(rng, 0.9, height=0.8, arms=(0.35, 0.3))
+    track = np.column_stack([np.linspace(-1, 2, 10), np.full(10, -1.5), np.full(10, 1.1)])
+    recs, frags, _, vox, ids = stocks.make_stocks(np.concatenate([trunk, arm, neighbour]), voxel_m=0.02, eps_m=0.30, track=track)
+    assert len(recs) == 2 and not frags
+    along = np.array([1.0, 0.0, 0.0])
+    want = stocks.side_centroid(np.concatenate([trunk, arm]), along)
+    assert np.linalg.norm(np.asarray(recs[0].centroid) - want) < 0.03, (recs[0].centroid, want)
+    high = vox[:, 2] > 0.6
+    assert set(ids[high & (vox[:, 0] < 0.4)]) == {recs[0].id} and set(ids[high & (vox[:, 0] > 0.5)]) == {recs[1].id}
+    assert "wide" not in recs[1].flags
+
+
 def test_side_centroid_ignores_how_deep_a_trunk_is_reconstructed() -> None:
     """A trunk reconstructed as a flat strip or as its full front half has the same centroid."""
     rng = np.random.default_rng(1)
