@@ -1,6 +1,7 @@
 from __future__ import annotations
 
 import json
+import signal
 import sys
 from pathlib import Path
 
@@ -30,9 +31,14 @@ def demo(out: Path, seed: int, length_m: float, size: str, port: int, serve_s: f
         serve_s = float("inf") if sys.stdin.isatty() and not as_json else 0.0
     opts = DemoOptions(out=out, seed=seed, length_m=length_m, width=w, height=h, port=port, serve_s=serve_s)
     say = (lambda m: click.echo(m, err=True)) if as_json else click.echo
+    signal.signal(signal.SIGTERM, _terminated)  # unwind, so the demo stops the daemon and server it started
     try:
         result = run(opts, say)
     except RuntimeError as err:
         raise click.ClickException(str(err)) from err
     if as_json:
         click.echo(json.dumps(result.summary))
+
+
+def _terminated(signum: int, _frame: object) -> None:
+    raise SystemExit(128 + signum)
