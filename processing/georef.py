@@ -17,7 +17,8 @@ the row axis undetermined (tilt errors up to 175 degrees measured). So:
    image observations and enter the same fit with their own sigma; three or more that span an area fix
    the full attitude on their own.
 4. *Odometry* (``processing.odometry``): where the positions are metre-grade, the images' spacing along the
-   row is then corrected to the travelled distance, which SfM's scale drift does not follow.
+   row is then corrected to the travelled distance, which SfM's scale drift does not follow: the reported
+   camera centres here, the dense points in the dense stage (the model keeps its own consistent poses).
 
 Output ``work_dir/georef/``: ``model/`` (the COLMAP model in the local frame), ``cameras.json`` (per image:
 name, registered, centre in the geo CRS and local frame, prior and residual; the transform; the frame).
@@ -39,7 +40,7 @@ import numpy as np
 
 from processing.context import MissingInput, StageContext, StageError
 from processing.geo import GcpFile, LocalFrame, read_gcp, read_geo, transform, working_crs
-from processing.odometry import AlongTrackWarp, along_track_warp, apply_to_model
+from processing.odometry import AlongTrackWarp, along_track_warp
 from processing.sfm import Prior, priors_from_geo, read_frame, read_model, resolve_geo
 
 logger = logging.getLogger(__name__)
@@ -481,8 +482,6 @@ def run(ctx: StageContext) -> Path:
         fit_info = {"observations": {"camera": len(obs)}}
         georeferenced = False
     rec.transform(pycolmap.Sim3d(sim.scale, pycolmap.Rotation3d(sim.R), sim.t))
-    if warp is not None:
-        apply_to_model(rec, warp)
     tmp = out / "model.part"
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
@@ -512,6 +511,7 @@ def run(ctx: StageContext) -> Path:
         "transform_model_to_local": sim.to_json(),
         "levelling": level_info,
         "fit": fit_info,
+        "odometry_warp": warp.to_json() if warp is not None else None,  # the dense stage moves its points by it
         "registered": len(centres),
         "images": len(names),
         "seconds": time.perf_counter() - t0,

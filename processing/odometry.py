@@ -8,8 +8,11 @@ pose priors in the mapping: < 1 cm there), so this is used only for loose priors
 
 ``along_track_warp`` compares, camera by camera, the along-row position in the georeferenced model with the
 travelled distance, and returns a smooth 1D correction along the row axis (zero mean: the GNSS fit keeps the
-row's place); ``apply_to_model`` moves the cameras and the sparse points by it, so that the dense stage
-triangulates with the corrected baselines.
+row's place). The georef stage moves the reported camera centres by it and stores it in ``cameras.json``;
+the dense stage moves its points by it after triangulating with the model's own poses. Moving the model's
+cameras instead changed neighbouring baselines by several per cent where the correction turns within a
+metre, and the dense stage's third-view depth check (1 %) then dropped most of a stock (a demo target pass:
+one stock 55 voxels instead of 399, 167k dense points instead of 216k).
 """
 
 from __future__ import annotations
@@ -42,6 +45,13 @@ class AlongTrackWarp:
     def summary(self) -> dict[str, float]:
         return {"max_shift_m": round(float(np.abs(self.shift_m).max()), 4), "smooth_m": SMOOTH_M}
 
+    def to_json(self) -> dict[str, list[float]]:
+        return {k: np.asarray(getattr(self, k), float).tolist() for k in ("origin", "direction", "knots_m", "shift_m")}
+
+    @classmethod
+    def from_json(cls, doc: dict[str, Any]) -> AlongTrackWarp:
+        return cls(*(np.asarray(doc[k], float) for k in ("origin", "direction", "knots_m", "shift_m")))
+
 
 def along_track_warp(centres: np.ndarray, travelled: np.ndarray, *, smooth_m: float = SMOOTH_M) -> AlongTrackWarp | None:
     """``centres`` (N, 3) georeferenced camera centres in capture order; ``travelled`` (N - 1,) metres per
@@ -72,17 +82,3 @@ def along_track_warp(centres: np.ndarray, travelled: np.ndarray, *, smooth_m: fl
                        float(np.abs(e).max()))  # fmt: skip
         return None
     return AlongTrackWarp(C[0].copy(), d, s, e)
-
-
-def apply_to_model(rec: Any, warp: AlongTrackWarp) -> None:
-    """Move the registered cameras (orientation kept) and the 3D points of a pycolmap model by ``warp``."""
-    import pycolmap
-
-    for image_id in rec.reg_image_ids():
-        im = rec.image(image_id)
-        pose = im.cam_from_world()
-        R = np.asarray(pose.rotation.matrix(), float)
-        centre = warp.apply(np.asarray(im.projection_center(), float))[0]
-        rec.frame(im.frame_id).set_cam_from_world(im.camera_id, pycolmap.Rigid3d(pose.rotation, -R @ centre))
-    for point in rec.points3D.values():
-        point.xyz = warp.apply(point.xyz)[0]

@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
-from processing.odometry import along_track_warp, apply_to_model
+from processing.odometry import AlongTrackWarp, along_track_warp
 
 
 def _row(n: int = 61, spacing: float = 0.5, heading_deg: float = 35.0) -> tuple[np.ndarray, np.ndarray]:
@@ -47,26 +49,13 @@ def test_no_warp_for_a_pass_that_does_not_go_forward() -> None:
     assert along_track_warp(truth, jittery) is None
 
 
-def test_apply_to_model_moves_cameras_and_points_keeping_orientation() -> None:
-    pycolmap = pytest.importorskip("pycolmap")
-    truth, d = _row(n=12)
+def test_the_warp_travels_as_json() -> None:
+    truth, _ = _row(n=12)
     travelled = np.full(11, 0.5)
     travelled[5] = 0.6  # one step 10 cm longer than the model's
     warp = along_track_warp(truth, travelled, smooth_m=0.2)
     assert warp is not None
-    rec = pycolmap.Reconstruction()
-    cam = pycolmap.Camera(model="SIMPLE_PINHOLE", width=640, height=480, params=[500.0, 320.0, 240.0], camera_id=1)
-    rec.add_camera_with_trivial_rig(cam)
-    R = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]])
-    rot = pycolmap.Rotation3d(R)
-    for k, c in enumerate(truth, start=1):
-        rec.add_image_with_trivial_frame(pycolmap.Image(name=f"{k:03d}.jpg", camera_id=1, image_id=k),
-                                         pycolmap.Rigid3d(rot, -R @ c))  # fmt: skip
-    pid = rec.add_point3D(truth[8] + np.array([0.0, 0.0, 0.5]), pycolmap.Track())
-    apply_to_model(rec, warp)
-    centres = np.array([rec.image(k).projection_center() for k in range(1, 13)])
-    moved = (centres - truth) @ d
-    assert np.allclose(centres, warp.apply(truth))
-    assert moved[8] - moved[3] == pytest.approx(0.1, abs=0.01)  # the long step is now in the model
-    assert np.allclose(rec.image(4).cam_from_world().rotation.matrix(), R)
-    assert np.allclose(rec.points3D[pid].xyz, warp.apply(truth[8] + np.array([0.0, 0.0, 0.5]))[0])
+    again = AlongTrackWarp.from_json(json.loads(json.dumps(warp.to_json())))
+    moved = (again.apply(truth) - truth) @ warp.direction
+    assert np.allclose(again.apply(truth), warp.apply(truth))
+    assert moved[8] - moved[3] == pytest.approx(0.1, abs=0.01)  # the long step is now in the positions
