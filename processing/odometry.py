@@ -9,7 +9,8 @@ pose priors in the mapping: < 1 cm there), so this is used only for loose priors
 ``along_track_warp`` compares, camera by camera, the along-row position in the georeferenced model with the
 travelled distance, and returns a smooth 1D correction along the row axis (zero mean: the GNSS fit keeps the
 row's place). The georef stage moves the reported camera centres by it and stores it in ``cameras.json``;
-the dense stage moves its points by it after triangulating with the model's own poses. Moving the model's
+the dense stage moves its points by it after triangulating with the model's own poses (and the
+reflectance stage moves them back to project them with those poses). Moving the model's
 cameras instead changed neighbouring baselines by several per cent where the correction turns within a
 metre, and the dense stage's third-view depth check (1 %) then dropped most of a stock (a demo target pass:
 one stock 55 voxels instead of 399, 167k dense points instead of 216k).
@@ -41,6 +42,15 @@ class AlongTrackWarp:
         x = np.asarray(x, float).reshape(-1, 3)
         s = (x - self.origin) @ self.direction
         return x + np.interp(s, self.knots_m, self.shift_m)[:, None] * self.direction
+
+    def undo(self, x: np.ndarray) -> np.ndarray:
+        """The inverse of ``apply``: points moved by it back into the model's frame (fixed point; the
+        correction changes by far less than 1 m per metre)."""
+        x = np.asarray(x, float).reshape(-1, 3)
+        y = x
+        for _ in range(10):
+            y = x - np.interp((y - self.origin) @ self.direction, self.knots_m, self.shift_m)[:, None] * self.direction
+        return y
 
     def summary(self) -> dict[str, float]:
         return {"max_shift_m": round(float(np.abs(self.shift_m).max()), 4), "smooth_m": SMOOTH_M}

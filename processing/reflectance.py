@@ -25,6 +25,7 @@ from processing.dense import make_views, mask_path, resolve_masks
 from processing.detect import image_size, read_mask
 from processing.geo import LocalFrame
 from processing.georef import read_georef
+from processing.odometry import AlongTrackWarp
 from processing.plyio import read_ply
 from processing.sequoia_meta import MetadataError, irradiance, radiance, read_band
 
@@ -44,7 +45,10 @@ def run(ctx: StageContext) -> Path:
     cloud = read_ply(ctx.stage_dir("stocks") / "stocks.ply")
     if cloud.stock_id is None:
         raise MissingInput("stocks.ply has no stock_id property")
-    stocks = _sampled_stocks(frame.to_local(cloud.points), cloud.stock_id)
+    local = frame.to_local(cloud.points)
+    if cams.get("odometry_warp"):  # the points were moved along the row; the model's poses were not
+        local = AlongTrackWarp.from_json(cams["odometry_warp"]).undo(local)
+    stocks = _sampled_stocks(local, cloud.stock_id)
     captures = {c["rgb"]: c for c in json.loads((ctx.acq_dir / "captures.json").read_text())}
     homographies = _calibrated_homographies(ctx)
     masks = resolve_masks(ctx)

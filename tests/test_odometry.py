@@ -59,3 +59,5 @@ def test_the_warp_travels_as_json() -> None:
     moved = (again.apply(truth) - truth) @ warp.direction
     assert np.allclose(again.apply(truth), warp.apply(truth))
     assert moved[8] - moved[3] == pytest.approx(0.1, abs=0.01)  # the long step is now in the positions
+    above = truth + np.array([0.2, -0.1, 0.6])
+    assert np.abs(again.undo(again.apply(above)) - above).max() < 1e-5  # the reflectance stage goes back
