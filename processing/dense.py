@@ -37,7 +37,7 @@ import numpy as np
 from processing.context import MissingInput, StageContext, StageError
 from processing.geo import LocalFrame
 from processing.georef import _opencv_dist, read_georef
-from processing.odometry import AlongTrackWarp
+from processing.odometry import warp_of
 from processing.plyio import write_ply
 from processing.threads import limit_blas
 
@@ -563,8 +563,8 @@ def run(ctx: StageContext) -> Path:
     long_side = int(getattr(ctx.settings, "dense_image_size", 800))
     views = make_views(rec, names, long_side)
     res = densify(views, ctx.images(), masks, threads=int(getattr(ctx.settings, "threads", 2)), progress=ctx.report)
-    if cams.get("odometry_warp"):  # triangulated with the model's poses, then moved as the cameras were
-        res.points = AlongTrackWarp.from_json(cams["odometry_warp"]).apply(res.points)
+    if (warp := warp_of(cams)) is not None:  # triangulated with the model's poses, then moved as the cameras were
+        res.points = warp.apply(res.points)
     frame = LocalFrame.from_json(cams) if cams.get("georeferenced") else None
     world = frame.to_world(res.points) if frame else res.points
     write_ply(out / "points.ply", world, None, properties={

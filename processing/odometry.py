@@ -19,7 +19,7 @@ one stock 55 voxels instead of 399, 167k dense points instead of 216k).
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from typing import Any
 
 import numpy as np
@@ -56,11 +56,17 @@ class AlongTrackWarp:
         return {"max_shift_m": round(float(np.abs(self.shift_m).max()), 4), "smooth_m": SMOOTH_M}
 
     def to_json(self) -> dict[str, list[float]]:
-        return {k: np.asarray(getattr(self, k), float).tolist() for k in ("origin", "direction", "knots_m", "shift_m")}
+        return {f.name: np.asarray(getattr(self, f.name), float).tolist() for f in fields(self)}
 
     @classmethod
     def from_json(cls, doc: dict[str, Any]) -> AlongTrackWarp:
-        return cls(*(np.asarray(doc[k], float) for k in ("origin", "direction", "knots_m", "shift_m")))
+        return cls(*(np.asarray(doc[f.name], float) for f in fields(cls)))
+
+
+def warp_of(cameras: dict[str, Any]) -> AlongTrackWarp | None:
+    """The warp the georef stage stored in ``cameras.json``, if it made one."""
+    doc = cameras.get("odometry_warp")
+    return AlongTrackWarp.from_json(doc) if doc else None
 
 
 def along_track_warp(centres: np.ndarray, travelled: np.ndarray, *, smooth_m: float = SMOOTH_M) -> AlongTrackWarp | None:

@@ -25,7 +25,7 @@ from processing.dense import make_views, mask_path, resolve_masks
 from processing.detect import image_size, read_mask
 from processing.geo import LocalFrame
 from processing.georef import read_georef
-from processing.odometry import AlongTrackWarp
+from processing.odometry import warp_of
 from processing.plyio import read_ply
 from processing.sequoia_meta import MetadataError, irradiance, radiance, read_band
 
@@ -46,8 +46,8 @@ def run(ctx: StageContext) -> Path:
     if cloud.stock_id is None:
         raise MissingInput("stocks.ply has no stock_id property")
     local = frame.to_local(cloud.points)
-    if cams.get("odometry_warp"):  # the points were moved along the row; the model's poses were not
-        local = AlongTrackWarp.from_json(cams["odometry_warp"]).undo(local)
+    if (warp := warp_of(cams)) is not None:  # the points were moved along the row; the model's poses were not
+        local = warp.undo(local)
     stocks = _sampled_stocks(local, cloud.stock_id)
     captures = {c["rgb"]: c for c in json.loads((ctx.acq_dir / "captures.json").read_text())}
     homographies = _calibrated_homographies(ctx)

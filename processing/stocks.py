@@ -192,12 +192,14 @@ def split_clusters(vox: np.ndarray, labels: np.ndarray, s: np.ndarray, across: n
     groups = [idx for k in range(labels.max() + 1 if len(labels) else 0)
               if len(idx := np.nonzero(labels == k)[0]) >= MIN_CLUSTER_VOXELS]  # fmt: skip
     trunks = [[(pos, idx[m]) for pos, m in find_trunks(vox[idx], s[idx])] for idx in groups]
+    standing = [(pos, t, (h, j), np.percentile(vox[t, 2], 1), float(np.median(across[t])))
+                for h, listed in enumerate(trunks) for j, (pos, t) in enumerate(listed)]  # fmt: skip
     shares: dict[tuple[int, int], list[np.ndarray]] = {}
     flags: dict[tuple[int, int], list[str]] = {}
     woods: dict[tuple[int, int], np.ndarray] = {}
     for g, idx in enumerate(groups):
         own = [(pos, t, (g, j)) for j, (pos, t) in enumerate(trunks[g])]
-        guests = guest_trunks(g, groups, trunks, vox, s, across)
+        guests = guest_trunks(g, idx, standing, vox, s, across)
         every = sorted(own + guests, key=lambda t: t[0])
         if len(every) == 1:
             shares.setdefault((g, 0), []).append(idx)
@@ -223,21 +225,16 @@ def split_clusters(vox: np.ndarray, labels: np.ndarray, s: np.ndarray, across: n
     return [Cluster(np.concatenate(parts), 1, flags[key], woods.get(key)) for key, parts in shares.items()]
 
 
-def guest_trunks(g: int, groups: list[np.ndarray], trunks: list[list[tuple[float, np.ndarray]]], vox: np.ndarray,
-                 s: np.ndarray, across: np.ndarray) -> list[tuple[float, np.ndarray, tuple[int, int]]]:
-    """Trunks of other clusters standing within cluster ``g``'s stretch of the row, on its ground and in
-    its row (across the row within ``TRUNK_ZONE_M``): the pieces of arm above them are theirs."""
-    idx = groups[g]
+def guest_trunks(g: int, idx: np.ndarray, standing: list[tuple[float, np.ndarray, tuple[int, int], float, float]],
+                 vox: np.ndarray, s: np.ndarray, across: np.ndarray) -> list[tuple[float, np.ndarray, tuple[int, int]]]:
+    """Trunks of other clusters (``standing``: position along, voxels, key, foot height, place across)
+    within cluster ``g``'s stretch of the row (voxels ``idx``), on its ground and in its row (across the row
+    within ``TRUNK_ZONE_M``): the pieces of arm above them are theirs."""
     lo, hi = np.percentile(s[idx], [1, 99])
     foot = np.percentile(vox[idx, 2], 1)
     line = float(np.median(across[idx]))
-    out = []
-    for h, listed in enumerate(trunks):
-        for j, (pos, t) in enumerate(listed):
-            if h != g and lo < pos < hi and abs(np.percentile(vox[t, 2], 1) - foot) < FRAGMENT_LIFT_M \
-                    and abs(float(np.median(across[t])) - line) < TRUNK_ZONE_M:
-                out.append((pos, t, (h, j)))
-    return out
+    return [(pos, t, key) for pos, t, key, z, a in standing
+            if key[0] != g and lo < pos < hi and abs(z - foot) < FRAGMENT_LIFT_M and abs(a - line) < TRUNK_ZONE_M]
 
 
 def ground_line(bases_s: np.ndarray, bases_z: np.ndarray) -> tuple[float, float]:

@@ -355,19 +355,28 @@ def test_a_stock_seen_only_in_part_keeps_its_identity(clean_row) -> None:
     assert {t["id"]: t for t in refused["target"]}[sid]["match"] is None
 
 
+def _reference_saw_in_part(clean_row, index: int, percent: float):  # type: ignore[no-untyped-def]
+    """(target stock id, its reference id, register(params=None) -> target entries by id) with the reference
+    keeping only the lowest ``percent`` % of that stock's points."""
+    ref, tgt, truth = clean_row
+    sid = int(np.unique(tgt.stock_id)[index])
+    rid = truth.reference_ids[sid][0]
+    own = ref.stock_id == rid
+    keep = ~own | (ref.points[:, 2] <= np.percentile(ref.points[own, 2], percent))
+
+    def run(params: AssignParams | None = None) -> dict:
+        result = register(ref.points[keep], ref.stock_id[keep], tgt.points, tgt.stock_id, params=params)
+        return {t["id"]: t for t in result["target"]}
+
+    return sid, rid, run
+
+
 def test_a_stock_the_reference_saw_only_in_part_keeps_its_identity(clean_row) -> None:
     """The reference saw only the lower 30 % of one stock: the whole target stock covers it, though few of
     the target's points land on it."""
-    ref, tgt, truth = clean_row
-    sid = int(np.unique(tgt.stock_id)[6])
-    rid = truth.reference_ids[sid][0]
-    own = ref.stock_id == rid
-    keep = ~own | (ref.points[:, 2] <= np.percentile(ref.points[own, 2], 30))
-    result = register(ref.points[keep], ref.stock_id[keep], tgt.points, tgt.stock_id)
-    assert {t["id"]: t for t in result["target"]}[sid]["match"] == rid
-    strict = AssignParams(seen_in_part_coverage=1.01, partial_fitness=1.01, placed_coverage=1.01)
-    refused = register(ref.points[keep], ref.stock_id[keep], tgt.points, tgt.stock_id, params=strict)
-    assert {t["id"]: t for t in refused["target"]}[sid]["match"] is None
+    sid, rid, run = _reference_saw_in_part(clean_row, 6, 30)
+    assert run()[sid]["match"] == rid
+    assert run(AssignParams(seen_in_part_coverage=1.01, partial_fitness=1.01, placed_coverage=1.01))[sid]["match"] is None
 
 
 def test_a_stock_its_neighbours_place_needs_only_to_cover_its_reference(clean_row) -> None:
@@ -375,13 +384,7 @@ def test_a_stock_its_neighbours_place_needs_only_to_cover_its_reference(clean_ro
     no shape rule confirms the pair, but it lies where its matched neighbours put the one free reference
     stock between them and covers it; a young stock replanted in a dead one's place covers far less
     (``test_a_young_stock_replanted_where_an_old_one_died_is_new``)."""
-    ref, tgt, truth = clean_row
-    sid = int(np.unique(tgt.stock_id)[5])
-    rid = truth.reference_ids[sid][0]
-    own = ref.stock_id == rid
-    keep = ~own | (ref.points[:, 2] <= np.percentile(ref.points[own, 2], 12))
-    result = register(ref.points[keep], ref.stock_id[keep], tgt.points, tgt.stock_id)
-    got = {t["id"]: t for t in result["target"]}[sid]
+    sid, rid, run = _reference_saw_in_part(clean_row, 5, 12)
+    got = run()[sid]
     assert got["match"] == rid and got["fitness"] < AssignParams().seen_in_part_fitness
-    unplaced = register(ref.points[keep], ref.stock_id[keep], tgt.points, tgt.stock_id, params=AssignParams(placed_coverage=1.01))
-    assert {t["id"]: t for t in unplaced["target"]}[sid]["match"] is None
+    assert run(AssignParams(placed_coverage=1.01))[sid]["match"] is None
