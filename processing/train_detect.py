@@ -51,7 +51,7 @@ class TrainConfig:
     min_instance_px: int = 40  # at the working resolution
     sigma_px: float = 5.0  # centre heatmap Gaussian, working pixels
     val_every_s: float = 300.0
-    init: str | None = None  # a .pt state dict of an earlier run (same base) to continue from
+    init: str | None = None  # a .pt state dict of an earlier run (same or narrower base) to continue from
 
 
 # -- data ---------------------------------------------------------------------------------------------
@@ -217,6 +217,51 @@ def to_input(images: np.ndarray) -> np.ndarray:
 OFFSET_SCALE = 32.0  # the offset channels predict pixels / 32 (keeps the raw outputs near 1)
 
 
+def _level_channels(base: int) -> tuple[int, int, int, int]:
+    return base, base * 2, base * 4, base * 6
+
+
+def _input_groups(base: int) -> dict[str, tuple[int, ...]]:
+    """The channel groups concatenated into each decoder convolution (upsampled, skip)."""
+    c1, c2, c3, c4 = _level_channels(base)
+    return {"u3.0.weight": (c4, c3), "u2.0.weight": (c3, c2), "u1.0.weight": (c2, c1), "head.0.0.weight": (c1, 3)}
+
+
+def widen_state(old: dict[str, Any], net: Any) -> dict[str, Any]:
+    """``old`` (a state dict of a narrower ``build_net``) embedded in ``net``'s fresh state so that the
+    wider net computes what the narrow one did (Net2WiderNet): old channels keep their weights, new
+    channels start from ``net``'s initialisation, and the weights from new channels into old ones are
+    zero. Training then grows the new channels from there."""
+    new = net.state_dict()
+    base_old, base_new = int(old["d1.0.weight"].shape[0]), int(new["d1.0.weight"].shape[0])
+    if base_old > base_new:
+        raise TrainError(f"cannot narrow a base-{base_old} network to base {base_new}")
+    groups_old, groups_new = _input_groups(base_old), _input_groups(base_new)
+    out = {}
+    for key, t in new.items():
+        if key not in old:
+            raise TrainError(f"the earlier network has no {key}")
+        o = old[key]
+        t = t.clone()
+        if t.ndim == 0 or o.shape == t.shape:
+            out[key] = o.clone()
+            continue
+        if t.ndim != o.ndim or any(a > b for a, b in zip(o.shape, t.shape, strict=True)):
+            raise TrainError(f"{key}: {tuple(o.shape)} does not fit in {tuple(t.shape)}")
+        if t.ndim == 1:  # BatchNorm weight, bias and running statistics
+            t[: o.shape[0]] = o
+        else:  # convolution [out, in, kh, kw]: old inputs land in each concatenated group's first channels
+            n_out = o.shape[0]
+            t[:n_out] = 0
+            src = dst = 0
+            for g_old, g_new in zip(groups_old.get(key, (o.shape[1],)), groups_new.get(key, (t.shape[1],)),
+                                    strict=True):  # fmt: skip
+                t[:n_out, dst : dst + g_old] = o[:, src : src + g_old]
+                src, dst = src + g_old, dst + g_new
+        out[key] = t
+    return out
+
+
 def build_net(base: int = 16) -> Any:
     """A small U-Net: 4 levels (1/2 .. 1/16, the last dilated), bilinear upsampling, a light head at the
     working resolution that also sees the input image (sharp edges). Four output channels: stock logit,
@@ -232,7 +277,7 @@ def build_net(base: int = 16) -> Any:
             nn.ReLU(inplace=True),
         )
 
-    c1, c2, c3, c4 = base, base * 2, base * 4, base * 6
+    c1, c2, c3, c4 = _level_channels(base)
 
     class UNet(nn.Module):
         def __init__(self) -> None:
@@ -414,8 +459,12 @@ def train(
     net = build_net(cfg.base)
     if cfg.init:
         try:
-            net.load_state_dict(torch.load(cfg.init, map_location="cpu", weights_only=True))
-        except (OSError, RuntimeError) as err:
+            state = torch.load(cfg.init, map_location="cpu", weights_only=True)
+            if state["d1.0.weight"].shape[0] != cfg.base:
+                state = widen_state(state, net)
+                log(f"widened {cfg.init} to base {cfg.base}")
+            net.load_state_dict(state)
+        except (OSError, RuntimeError, KeyError) as err:
             raise TrainError(f"cannot continue from {cfg.init}: {err}") from err
         log(f"continuing from {cfg.init}")
     n_params = sum(p.numel() for p in net.parameters())

@@ -158,27 +158,18 @@ class Written:
     written: bool
 
 
-class PtyReceiver:
-    """A :class:`VirtualReceiver` writing in real time to a pty reachable at ``port`` (a symlink).
+class SerialPty:
+    """A serial port as a driver sees one: a pty behind a fixed path (``port``, a symlink), which can be
+    pulled (``unplug()``: the driver's reads fail, the path vanishes) and plugged again behind the same path."""
 
-    ``unplug()`` closes the pty (the driver's read fails, as with a pulled USB cable) and removes the link;
-    ``replug()`` opens a fresh pty behind the same link. ``log`` records every epoch's fate.
-    """
-
-    def __init__(self, receiver: VirtualReceiver | None = None, *, link_dir: str | Path | None = None) -> None:
-        self.receiver = receiver or VirtualReceiver()
+    def __init__(self, link_dir: str | Path | None = None, *, prefix: str = "vinemap-gnss-") -> None:
         self._own_dir = link_dir is None
-        self._dir = Path(link_dir) if link_dir is not None else Path(tempfile.mkdtemp(prefix="vinemap-gnss-"))
+        self._dir = Path(link_dir) if link_dir is not None else Path(tempfile.mkdtemp(prefix=prefix))
         self.port = str(self._dir / "gnss0")
-        self.log: list[Written] = []
         self._master: int | None = None
         self._slave: int | None = None
         self._lock = threading.Lock()
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
-        self.overruns = 0
 
-    # -- plug -----------------------------------------------------------------------------------------
     @property
     def plugged(self) -> bool:
         return self._master is not None
@@ -197,7 +188,7 @@ class PtyReceiver:
             os.symlink(os.ttyname(slave), tmp)
             os.replace(tmp, self.port)
             self._master, self._slave = master, slave
-        logger.debug("virtual GNSS plugged at %s -> %s", self.port, os.readlink(self.port))
+        logger.debug("virtual serial port plugged at %s -> %s", self.port, os.readlink(self.port))
 
     def unplug(self) -> None:
         """Close the pty: the driver's next read fails; reopening fails until ``replug()``."""
@@ -211,7 +202,47 @@ class PtyReceiver:
                     with contextlib.suppress(OSError):
                         os.close(fd)
             self._master = self._slave = None
-        logger.debug("virtual GNSS unplugged")
+        logger.debug("virtual serial port unplugged")
+
+    def write(self, data: bytes) -> int | None:
+        """Bytes written (fewer than ``data`` when the buffer is full), None while unplugged; OSError
+        (EAGAIN: the buffer is full, EIO: nobody has the port open) as ``os.write`` raises it."""
+        with self._lock:
+            return None if self._master is None else os.write(self._master, data)
+
+    def close(self) -> None:
+        self.unplug()
+        if self._own_dir:
+            with contextlib.suppress(OSError):
+                self._dir.rmdir()
+
+
+class PtyReceiver:
+    """A :class:`VirtualReceiver` writing in real time to a pty reachable at ``port`` (a symlink).
+
+    ``unplug()`` closes the pty (the driver's read fails, as with a pulled USB cable) and removes the link;
+    ``replug()`` opens a fresh pty behind the same link. ``log`` records every epoch's fate.
+    """
+
+    def __init__(self, receiver: VirtualReceiver | None = None, *, link_dir: str | Path | None = None) -> None:
+        self.receiver = receiver or VirtualReceiver()
+        self.pty = SerialPty(link_dir)
+        self.port = self.pty.port
+        self.log: list[Written] = []
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self.overruns = 0
+
+    @property
+    def plugged(self) -> bool:
+        return self.pty.plugged
+
+    def replug(self) -> None:
+        self.pty.replug()
+
+    def unplug(self) -> None:
+        self.pty.unplug()
 
     # -- run ------------------------------------------------------------------------------------------
     def start(self) -> PtyReceiver:
@@ -229,10 +260,7 @@ class PtyReceiver:
 
     def close(self) -> None:
         self.stop()
-        self.unplug()
-        if self._own_dir:
-            with contextlib.suppress(OSError):
-                self._dir.rmdir()
+        self.pty.close()
 
     def __enter__(self) -> PtyReceiver:
         return self.start()
@@ -255,17 +283,15 @@ class PtyReceiver:
                 self.log.append(Written(epoch.index, _iso_ms(epoch.time), time.monotonic(), ok))
 
     def _write(self, data: bytes) -> bool:
-        with self._lock:
-            fd = self._master
-            if fd is None:
+        try:
+            n = self.pty.write(data)
+        except OSError as err:
+            if err.errno in (errno.EAGAIN, errno.EIO):
+                self.overruns += 1
                 return False
-            try:
-                n = os.write(fd, data)
-            except OSError as err:
-                if err.errno in (errno.EAGAIN, errno.EIO):
-                    self.overruns += 1
-                    return False
-                raise
+            raise
+        if n is None:
+            return False
         if n < len(data):
             self.overruns += 1  # the UART's buffer overflowed: the line is cut, as on real hardware
             return False

@@ -298,6 +298,32 @@ def test_training_recipe_exports_a_contract_model(tmp_path: Path) -> None:
     assert out.with_suffix(".pt").exists()  # weights to continue from (--init)
 
 
+def test_a_narrow_network_widens_into_one_that_computes_the_same_maps() -> None:
+    torch = pytest.importorskip("torch")
+    from processing.train_detect import TrainError, build_net, widen_state
+
+    torch.manual_seed(0)
+    narrow, wide = build_net(4), build_net(6)
+    for m in narrow.modules():  # trained-looking BatchNorm statistics, so they must be carried too
+        if isinstance(m, torch.nn.BatchNorm2d):
+            m.running_mean.uniform_(-0.5, 0.5)
+            m.running_var.uniform_(0.5, 2.0)
+    x = torch.randn(2, 3, 48, 64)
+    narrow.eval(), wide.eval()
+    with torch.no_grad():
+        before = wide(x)
+        wide.load_state_dict(widen_state(narrow.state_dict(), wide))
+        assert torch.allclose(wide(x), narrow(x), atol=1e-5)
+        assert not torch.allclose(before, narrow(x), atol=1e-2)  # the fresh wide net did not already
+    zeroed = dict(wide.named_parameters())["d2.0.0.weight"]  # [8, 6, 3, 3]: new inputs 4, 5 into old outputs
+    assert zeroed[:8, 4:].abs().sum() == 0
+    wide.train()
+    wide(x).square().mean().backward()
+    assert zeroed.grad is not None and zeroed.grad[:8, 4:].abs().sum() > 0  # training grows the new channels
+    with pytest.raises(TrainError, match="narrow"):
+        widen_state(wide.state_dict(), build_net(4))
+
+
 def test_tune_picks_thresholds_without_torch_training(tmp_path: Path) -> None:
     pytest.importorskip("torch")
     from processing.train_detect import TrainConfig, train, tune

@@ -14,13 +14,11 @@ import bisect
 import contextlib
 import datetime as dt
 import math
-import os
 import shutil
 import sqlite3
 import tempfile
 import threading
 import time
-import tty
 import uuid
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
@@ -31,6 +29,7 @@ from capture.daemon import DaemonConfig
 from capture.settings import CaptureSettings
 from device.settings import CameraSettings, GnssSettings
 from sim import nmea
+from sim.gnss import SerialPty
 from sim.gnss_errors import EARTH_RADIUS_M, ErrorModel
 
 ORIGIN = (46.78, 6.64, 435.0)
@@ -166,16 +165,14 @@ class NmeaFeeder:
         self.rate_hz = rate_hz or 10.0 * row.scale
         self.errors = errors
         self.talker = talker
-        self._dir = Path(tempfile.mkdtemp(prefix="vinemap-rig-"))
-        self.port = str(self._dir / "gnss0")
+        self.pty = SerialPty(prefix="vinemap-rig-")
+        self.port = self.pty.port
         self.go_mono: float | None = None
         self.epochs = 0
         self.garbage_bytes = 0
         self.no_fix_epochs = 0
         self._garbage: list[bytes] = []
         self._no_fix_until = 0.0
-        self._master: int | None = None
-        self._slave: int | None = None
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -184,28 +181,10 @@ class NmeaFeeder:
 
     # -- plug -----------------------------------------------------------------------------------------
     def replug(self) -> None:
-        with self._lock:
-            if self._master is not None:
-                return
-            master, slave = os.openpty()
-            tty.setraw(slave)
-            os.set_blocking(master, False)
-            tmp = self.port + ".new"
-            with contextlib.suppress(FileNotFoundError):
-                os.unlink(tmp)
-            os.symlink(os.ttyname(slave), tmp)
-            os.replace(tmp, self.port)
-            self._master, self._slave = master, slave
+        self.pty.replug()
 
     def unplug(self) -> None:
-        with self._lock:
-            with contextlib.suppress(FileNotFoundError):
-                os.unlink(self.port)
-            for fd in (self._master, self._slave):
-                if fd is not None:
-                    with contextlib.suppress(OSError):
-                        os.close(fd)
-            self._master = self._slave = None
+        self.pty.unplug()
 
     # -- faults and motion ----------------------------------------------------------------------------
     def go(self) -> float:
@@ -237,9 +216,7 @@ class NmeaFeeder:
         self._stop.set()
         if self._thread is not None:
             self._thread.join()
-        self.unplug()
-        with contextlib.suppress(OSError):
-            self._dir.rmdir()
+        self.pty.close()
 
     def __enter__(self) -> NmeaFeeder:
         return self.start()
@@ -289,12 +266,8 @@ class NmeaFeeder:
         return data
 
     def _write(self, data: bytes) -> None:
-        with self._lock:
-            fd = self._master
-            if fd is None:
-                return
-            with contextlib.suppress(BlockingIOError, OSError):
-                os.write(fd, data)
+        with contextlib.suppress(OSError):  # a full buffer or nobody reading: the epoch is lost, as on a UART
+            self.pty.write(data)
 
 
 def _short_dir() -> Path:

@@ -140,7 +140,8 @@ def eval_cmd(model: Path | None, data: tuple[Path, ...], image_root: Path | None
 @click.option("--threads", type=int, default=None, help="torch threads (default: all cores).")
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--init", "init", type=click.Path(exists=True, dir_okay=False), default=None,
-              help="Continue from the .pt weights an earlier run wrote beside its ONNX file.")  # fmt: skip
+              help="Continue from the .pt weights an earlier run wrote beside its ONNX file; a narrower "
+                   "network's (smaller --width) is widened into this one, computing what it did.")  # fmt: skip
 @click.option("--image-root", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="Folder of a COCO file's images.")  # fmt: skip
 def train_cmd(data: tuple[Path, ...], out: Path, val: tuple[Path, ...], size: str, minutes: float,
