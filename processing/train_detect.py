@@ -135,6 +135,21 @@ def make_targets(ids: np.ndarray, sigma: float, min_px: int) -> tuple[np.ndarray
     return heat, offset
 
 
+def offset_weights(ids: np.ndarray) -> np.ndarray:
+    """Per-pixel weights of the offset loss: half spread over the stock pixels, half over the stocks,
+    each stock's half shared by its pixels. A pixel mean alone lets the large stocks of the imaged row
+    drown out the small ones behind it, whose votes then land on their big neighbour's centre."""
+    flat = ids.ravel().astype(np.int64)
+    counts = np.bincount(flat, minlength=int(flat.max()) + 1).astype(np.float64)
+    counts[0] = 0
+    n_px, n_stocks = counts.sum(), int((counts > 0).sum())
+    if n_stocks == 0:
+        return np.zeros(ids.shape, np.float32)
+    per_stock = np.where(counts > 0, 1.0 / (n_stocks * np.maximum(counts, 1)), 0.0)
+    w = (flat > 0) / n_px + per_stock[flat]
+    return w.reshape(ids.shape).astype(np.float32)
+
+
 # -- augmentation (numpy / OpenCV, at the working size) -----------------------------------------------
 
 
@@ -155,10 +170,10 @@ def augment(rng: np.random.Generator, img: Any, target: Any, ids: Any,
         m = cv2.getRotationMatrix2D((w / 2, h / 2), angle, s).astype(np.float64)
         m[:, 2] += rng.uniform(-0.1, 0.1, 2) * np.array([w, h], np.float64)
 
-        def warp(a: Any, interp: int) -> Any:
-            return cv2.warpAffine(
-                np.ascontiguousarray(a), m, (w, h), flags=interp, borderMode=cv2.BORDER_REFLECT
-            )
+        def warp(a: Any, interp: int) -> Any:  # outside the picture is black background: a reflected
+            # border would mirror a stock beside itself under one id, with one centre between the two
+            a = np.ascontiguousarray(a)
+            return cv2.warpAffine(a, m, (w, h), flags=interp, borderMode=cv2.BORDER_CONSTANT)
 
         img, target, ids = (
             warp(img, cv2.INTER_LINEAR),
@@ -497,7 +512,7 @@ def train(
                 xs.append(img)
                 ms.append(m)
                 hs.append(heat)
-                os_.append(np.concatenate([off, (ids > 0)[None].astype(np.float32)]))
+                os_.append(np.concatenate([off, offset_weights(ids)[None]]))
             x = torch.from_numpy(to_input(np.stack(xs)))
             mask_t = torch.from_numpy(np.stack(ms))[:, None]
             heat_t = torch.from_numpy(np.stack(hs))[:, None]
@@ -554,12 +569,15 @@ def train(
 
 
 HARD_PIXEL_SHARE = 0.05  # the mask loss adds the mean BCE of each image's hardest 5 % of pixels
+CENTRE_PEAK_WEIGHT = 4.0  # heatmap errors near a centre count up to 1 + this (small stocks' peaks)
 
 
 def _loss(torch: Any, y: Any, mask: Any, heat: Any, off: Any) -> tuple[Any, Any, Any]:
     """Mask: BCE + BCE of the hardest pixels + soft Dice (stocks are a small share of the picture; Dice
     keeps thin arms in play, the hard pixels are posts, trunk shadows and edges that a mean BCE forgives).
-    Centre: MSE x 200 on the heatmap; offsets: L1 x 0.01 in pixels over stock pixels (Panoptic-DeepLab)."""
+    Centre: MSE x 200 on the heatmap, weighted up near the centres (a missing peak merges its stock
+    into a neighbour); offsets: L1 x 0.02 in pixels, weighted by ``off``'s third channel
+    (``offset_weights``: pixels and stocks in equal parts)."""
     logits = y[:, :1]
     per_px = torch.nn.functional.binary_cross_entropy_with_logits(logits, mask, reduction="none").flatten(1)
     k = max(1, int(HARD_PIXEL_SHARE * per_px.shape[1]))
@@ -567,10 +585,10 @@ def _loss(torch: Any, y: Any, mask: Any, heat: Any, off: Any) -> tuple[Any, Any,
     p = torch.sigmoid(logits)
     inter = (p * mask).sum(dim=(1, 2, 3))
     dice = 1 - (2 * inter + 1) / (p.sum(dim=(1, 2, 3)) + mask.sum(dim=(1, 2, 3)) + 1)
-    heat_loss = 200.0 * torch.mean((y[:, 1:2] - heat) ** 2)
+    heat_loss = 200.0 * torch.mean((y[:, 1:2] - heat) ** 2 * (1 + CENTRE_PEAK_WEIGHT * heat))
     weight = off[:, 2:3]
-    l1 = (torch.abs(y[:, 2:4] * OFFSET_SCALE - off[:, :2]) * weight).sum() / weight.sum().clamp(min=1.0)
-    return bce + dice.mean(), heat_loss, 0.01 * l1
+    l1 = (torch.abs(y[:, 2:4] * OFFSET_SCALE - off[:, :2]) * weight).sum() / weight.sum().clamp(min=1e-6)
+    return bce + dice.mean(), heat_loss, 0.02 * l1
 
 
 # -- export -------------------------------------------------------------------------------------------

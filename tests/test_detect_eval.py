@@ -324,6 +324,37 @@ def test_a_narrow_network_widens_into_one_that_computes_the_same_maps() -> None:
         widen_state(wide.state_dict(), build_net(4))
 
 
+def test_offset_loss_gives_a_small_stock_the_weight_of_a_large_one() -> None:
+    from processing.train_detect import offset_weights
+
+    ids = np.zeros((40, 60), np.uint16)
+    ids[:, :30] = 1  # a trunk of the imaged row: 1200 px
+    ids[10:14, 40:44] = 2  # a stock of the row behind: 16 px
+    w = offset_weights(ids)
+    assert w[ids == 0].sum() == 0 and w.sum() == pytest.approx(2.0)
+    big, small = w[ids == 1].sum(), w[ids == 2].sum()
+    # half by pixels (1200 : 16), half by stocks (1 : 1): the small stock keeps well over a quarter
+    assert big == pytest.approx(1200 / 1216 + 0.5) and small == pytest.approx(16 / 1216 + 0.5)
+    assert small > 0.25 * big
+    assert offset_weights(np.zeros((4, 4), np.uint16)).sum() == 0
+
+
+def test_augmentation_never_shows_a_stock_twice() -> None:
+    from processing.train_detect import augment
+
+    img = np.full((48, 64, 3), 90, np.uint8)
+    ids = np.zeros((48, 64), np.uint16)
+    ids[:, 3:8] = 1  # a trunk near the left edge: a mirrored border would show it again left of itself
+    img[ids > 0] = (200, 40, 40)
+    rng = np.random.default_rng(0)
+    for _ in range(60):
+        _, target, out = augment(rng, img, (ids > 0).astype(np.float16), ids)
+        for row in out == 1:
+            runs = np.count_nonzero(np.diff(row.astype(np.int8)) == 1) + int(row[0])
+            assert runs <= 1
+        assert not (target[out == 0] > 0.5).any()
+
+
 def test_tune_picks_thresholds_without_torch_training(tmp_path: Path) -> None:
     pytest.importorskip("torch")
     from processing.train_detect import TrainConfig, train, tune
