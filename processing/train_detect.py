@@ -570,13 +570,14 @@ def train(
 
 HARD_PIXEL_SHARE = 0.05  # the mask loss adds the mean BCE of each image's hardest 5 % of pixels
 CENTRE_PEAK_WEIGHT = 4.0  # heatmap errors near a centre count up to 1 + this (small stocks' peaks)
+OFFSET_LOSS_WEIGHT = 0.04  # per pixel of L1: the votes decide more of the grouping than the peaks do
 
 
 def _loss(torch: Any, y: Any, mask: Any, heat: Any, off: Any) -> tuple[Any, Any, Any]:
     """Mask: BCE + BCE of the hardest pixels + soft Dice (stocks are a small share of the picture; Dice
     keeps thin arms in play, the hard pixels are posts, trunk shadows and edges that a mean BCE forgives).
     Centre: MSE x 200 on the heatmap, weighted up near the centres (a missing peak merges its stock
-    into a neighbour); offsets: L1 x 0.02 in pixels, weighted by ``off``'s third channel
+    into a neighbour); offsets: L1 x OFFSET_LOSS_WEIGHT in pixels, weighted by ``off``'s third channel
     (``offset_weights``: pixels and stocks in equal parts)."""
     logits = y[:, :1]
     per_px = torch.nn.functional.binary_cross_entropy_with_logits(logits, mask, reduction="none").flatten(1)
@@ -588,7 +589,7 @@ def _loss(torch: Any, y: Any, mask: Any, heat: Any, off: Any) -> tuple[Any, Any,
     heat_loss = 200.0 * torch.mean((y[:, 1:2] - heat) ** 2 * (1 + CENTRE_PEAK_WEIGHT * heat))
     weight = off[:, 2:3]
     l1 = (torch.abs(y[:, 2:4] * OFFSET_SCALE - off[:, :2]) * weight).sum() / weight.sum().clamp(min=1e-6)
-    return bce + dice.mean(), heat_loss, 0.02 * l1
+    return bce + dice.mean(), heat_loss, OFFSET_LOSS_WEIGHT * l1
 
 
 # -- export -------------------------------------------------------------------------------------------

@@ -352,10 +352,23 @@ def _acquisition_uuids(out: Path) -> list[str]:
 def evaluate(out: Path, scenarios: dict[str, Any]) -> dict[str, Any]:
     """Identity and position of the target's stocks against the truth of the synthetic vineyard."""
     from logbook import open_database
-    from processing import recon_eval as ev
 
     db = open_database(out / "logbook.sqlite", readonly=True)
     acqs = {r["role"]: dict(r) for r in db.execute("SELECT * FROM acquisitions ORDER BY id")}
+    obs = [dict(r) for r in db.execute(
+        "SELECT o.*, s.ordinal FROM stock_observations o LEFT JOIN stocks s ON s.id=o.stock_id "
+        "WHERE o.acquisition_id=? AND o.target_index IS NOT NULL", (acqs["target"]["id"],))]
+    db.conn.close()
+    placed = [{**o, "xyz": None if o["x"] is None else (o["x"], o["y"], o["z"])} for o in obs]
+    return judge(out, {k: acqs[k]["uuid"] for k in ("reference", "target")}, scenarios, placed)
+
+
+def judge(out: Path, uuids: dict[str, str], scenarios: dict[str, Any], placed: list[dict[str, Any]]) -> dict[str, Any]:
+    """``placed``: the target's stocks as registered (``target_index``, ``status``, ``ordinal`` of the
+    matched reference stock, ``xyz`` on the map), judged against the truth; ``out / "work" / uuid`` holds
+    each pass's ``georef`` and ``stocks`` stages. ``residuals_m`` maps truth id -> residual."""
+    from processing import recon_eval as ev
+
     truth = {}
     for kind, sc in scenarios.items():
         world = ev.load_world(sc.world_path)
@@ -365,18 +378,14 @@ def evaluate(out: Path, scenarios: dict[str, Any]) -> dict[str, Any]:
         facing = ev.lane_direction(stocks, centres)
         truth[kind] = (stocks, ev.truth_centroids(stocks, facing, seen=_seen(sc, stocks, records)), records)
     # each pass's stocks tied to truth stocks through its own camera poses (fitted to the true ones)
-    tied = {kind: _tie(out, acqs[kind]["uuid"], *truth[kind]) for kind in ("reference", "target")}
-    obs = [dict(r) for r in db.execute(
-        "SELECT o.*, s.ordinal FROM stock_observations o LEFT JOIN stocks s ON s.id=o.stock_id "
-        "WHERE o.acquisition_id=? AND o.target_index IS NOT NULL", (acqs["target"]["id"],))]
-    db.conn.close()
+    tied = {kind: _tie(out, uuids[kind], *truth[kind]) for kind in ("reference", "target")}
     ref_truth = tied["reference"]  # reference stock index (ordinal) -> truth id
     tgt_truth = tied["target"]
     ref_truth_ids = set(ref_truth.values())
     correct = judged = 0
-    residuals = []
+    residuals = {}
     centroids = truth["target"][1]
-    for o in obs:
+    for o in placed:
         t_id = tgt_truth.get(o["target_index"])
         if t_id is None:
             continue  # a target stock no truth stock explains (a fragment, a false stock)
@@ -386,17 +395,18 @@ def evaluate(out: Path, scenarios: dict[str, Any]) -> dict[str, Any]:
         else:
             ok = t_id not in ref_truth_ids  # "new" is right only for a stock the reference never had
         correct += ok
-        if o["status"] == "matched" and ok and o["x"] is not None:
-            residuals.append(float(np.linalg.norm(np.array([o["x"], o["y"], o["z"]]) - centroids.visible[t_id])))
+        if o["status"] == "matched" and ok and o["xyz"] is not None:
+            residuals[t_id] = float(np.linalg.norm(np.asarray(o["xyz"], float) - centroids.visible[t_id]))
     visible = {i for r in truth["target"][2].values() for i in r.get("visible", [])}
-    res = np.array(residuals) if residuals else np.array([np.nan])
+    res = np.array(list(residuals.values())) if residuals else np.array([np.nan])
     return {
         "stocks_truth": len([s for s in truth["target"][0] if s.id in visible]),
-        "stocks_found": len(obs),
+        "stocks_found": len(placed),
         "identity_correct_rate": round(correct / judged, 4) if judged else 0.0,
         "identities_judged": judged,
         "residual_median_m": round(float(np.nanmedian(res)), 4),
         "residual_p95_m": round(float(np.nanpercentile(res, 95)), 4),
+        "residuals_m": {int(k): round(v, 4) for k, v in sorted(residuals.items())},
     }
 
 

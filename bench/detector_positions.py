@@ -1,0 +1,121 @@
+"""Stock positions per detector: finished demo runs re-processed from detection on; prints ONE JSON line.
+
+For each ``vinemap demo --out DIR`` folder and each ``--model``, the worker's own stages detect, dense and
+stocks run again on the pass's images, camera poses and georeference (symlinked into a scratch folder),
+then the target is registered onto the reference (``processing.register``, global method, as the register
+stage does) and judged against the truth as the demo judges it (``vinemap.demo.judge``). The same captures
+for every model, so the comparison is not the run-to-run spread of live demos. Per model: identities,
+residual median / mean / p90 over the stocks every model placed correctly (pooled over the demos), and
+per demo; per model after the first, how many of those stocks it placed closer than the first model.
+
+2D figures (``vinemap detect eval``) and 3D positions do not move together, so a detector is shipped only
+when its positions here are no worse than the shipped one's.
+
+    .venv/bin/python bench/detector_positions.py [DEMO ...] [--model A.onnx --model B.onnx ...]
+
+Without DEMO folders it records one (``vinemap demo --seed 0``, some 7 minutes on 2 cores); without
+``--model`` it judges the shipped default model alone.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sqlite3
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+STAGES_KEPT = ("ingest", "sfm", "georef")  # what detection does not change
+
+
+def rerun(demo: Path, model: Path, scratch: Path) -> dict[str, Any]:
+    """One demo folder's passes re-processed with ``model`` under ``scratch``; the demo's judgement."""
+    from processing import dense, detect, register, stocks
+    from processing.context import StageContext
+    from processing.plyio import read_ply
+    from sim.scenario import Scenario
+    from vinemap import config
+    from vinemap import demo as demo_mod
+
+    db = sqlite3.connect(demo / "logbook.sqlite")
+    uuids = {r: db.execute("SELECT uuid FROM acquisitions WHERE role=?", (r,)).fetchone()[0]
+             for r in ("reference", "target")}  # fmt: skip
+    db.close()
+    os.environ["VINEMAP_CONFIG"] = str(demo / "vinemap.toml")
+    settings = config.load().processing.model_copy(update={"model": model})
+    for uuid in uuids.values():
+        work = scratch / "work" / uuid
+        work.mkdir(parents=True)
+        for kept in STAGES_KEPT:
+            (work / kept).symlink_to((demo / "work" / uuid / kept).resolve())
+        ctx = StageContext(acq_dir=work / "ingest", work_dir=work, settings=settings)
+        for module in (detect, dense, stocks):
+            module.run(ctx)
+    ply = {k: read_ply(scratch / "work" / u / "stocks" / "stocks.ply") for k, u in uuids.items()}
+    result = register.register(ply["reference"].points, ply["reference"].stock_id, ply["target"].points,
+                               ply["target"].stock_id, method="global")  # fmt: skip
+    stage_json = json.loads((scratch / "work" / uuids["target"] / "stocks" / "stocks.json").read_text())
+    centroid = {int(s["id"]): s["centroid"] for s in stage_json["stocks"]}  # as the register stage uses
+    placed = []
+    for t in result["target"]:
+        xyz = None
+        if t.get("transform") is not None:
+            c = np.append(np.asarray(centroid.get(int(t["id"]), t["centroid"]), float), 1.0)
+            xyz = (np.asarray(t["transform"], float) @ c)[:3]
+        placed.append({"target_index": int(t["id"]), "status": t["status"], "ordinal": t["match"], "xyz": xyz})
+    scenarios = {k: Scenario.load(demo / "sim" / f"scenario-{k}.json") for k in uuids}
+    return demo_mod.judge(scratch, uuids, scenarios, placed)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("demos", nargs="*", type=Path, help="folders of finished `vinemap demo --out` runs")
+    ap.add_argument("--model", action="append", type=Path, help="ONNX model (repeat to compare)")
+    args = ap.parse_args()
+    from processing.detect import DEFAULT_MODEL
+
+    args.model = args.model or [DEFAULT_MODEL]
+    runs: dict[str, list[dict[str, Any]]] = {str(m): [] for m in args.model}
+    with tempfile.TemporaryDirectory(prefix="vinemap-positions-") as tmp:
+        if not args.demos:
+            args.demos = [Path(tmp) / "demo"]
+            cmd = [sys.executable, "-m", "vinemap", "demo", "--seed", "0", "--serve", "0", "--out", str(args.demos[0])]
+            subprocess.run(cmd, check=True, stdout=sys.stderr)
+        for i, demo in enumerate(args.demos):
+            for j, model in enumerate(args.model):
+                runs[str(model)].append(rerun(demo.resolve(), model.resolve(), Path(tmp) / f"{i}-{j}"))
+                print(f"{demo.name} {model.name}: {runs[str(model)][-1]['residual_median_m']} m", file=sys.stderr)
+    # stocks every model placed correctly, per demo, so that the pooled figures compare like with like
+    common = [set.intersection(*(set(runs[str(m)][i]["residuals_m"]) for m in args.model))
+              for i in range(len(args.demos))]  # fmt: skip
+    first = str(args.model[0])
+    out: dict[str, Any] = {"demos": [str(d) for d in args.demos], "models": {}}
+    for m in map(str, args.model):
+        pooled = np.array([runs[m][i]["residuals_m"][t] for i in range(len(args.demos)) for t in sorted(common[i])])
+        row: dict[str, Any] = {
+            "identities_correct": sum(round(r["identity_correct_rate"] * r["identities_judged"]) for r in runs[m]),
+            "identities_judged": sum(r["identities_judged"] for r in runs[m]),
+            "stocks_compared": len(pooled),
+            "residual_median_m": round(float(np.median(pooled)), 4) if len(pooled) else None,
+            "residual_mean_m": round(float(np.mean(pooled)), 4) if len(pooled) else None,
+            "residual_p90_m": round(float(np.percentile(pooled, 90)), 4) if len(pooled) else None,
+            "per_demo_residual_median_m": [r["residual_median_m"] for r in runs[m]],
+        }
+        if m != first:
+            base = [runs[first][i]["residuals_m"][t] for i in range(len(args.demos)) for t in sorted(common[i])]
+            row["closer_than_first"] = int(np.sum(pooled < np.array(base)))
+        out["models"][m] = row
+    print(json.dumps(out))
+
+
+if __name__ == "__main__":
+    main()
