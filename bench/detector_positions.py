@@ -1,10 +1,10 @@
 """Stock positions per detector: finished demo runs re-processed from detection on; prints ONE JSON line.
 
-For each ``vinemap demo --out DIR`` folder and each ``--model``, the worker's own stages detect, dense and
-stocks run again on the pass's images, camera poses and georeference (symlinked into a scratch folder),
-then the target is registered onto the reference (``processing.register``, global method, as the register
-stage does) and judged against the truth as the demo judges it (``vinemap.demo.judge``). The same captures
-for every model, so the comparison is not the run-to-run spread of live demos. Per model: identities,
+For each ``vinemap demo --out DIR`` folder and each ``--model``, the worker's own stages detect, dense,
+stocks and register run again (``processing.pipeline``) on the pass's images, camera poses and
+georeference (symlinked into a scratch folder), the target registered onto the reference's new map, and
+the target's stocks are judged against the truth as the demo judges them (``vinemap.demo.judge``). The
+same captures for every model, so the comparison is not the run-to-run spread of live demos. Per model: identities,
 residual median / mean / p90 over the stocks every model placed correctly (pooled over the demos), and
 per demo; per model after the first, how many of those stocks it placed closer than the first model.
 
@@ -34,14 +34,15 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-STAGES_KEPT = ("ingest", "sfm", "georef")  # what detection does not change
+STAGES_KEPT = ("sfm", "georef")  # what detection does not change
+STAGES_RUN = ("detect", "dense", "stocks", "register")  # the worker's, in its order
 
 
 def rerun(demo: Path, model: Path, scratch: Path) -> dict[str, Any]:
     """One demo folder's passes re-processed with ``model`` under ``scratch``; the demo's judgement."""
-    from processing import dense, detect, register, stocks
     from processing.context import StageContext
-    from processing.plyio import read_ply
+    from processing.pipeline import run_pipeline
+    from processing.publish import registered_position
     from sim.scenario import Scenario
     from vinemap import config
     from vinemap import demo as demo_mod
@@ -52,26 +53,24 @@ def rerun(demo: Path, model: Path, scratch: Path) -> dict[str, Any]:
     db.close()
     os.environ["VINEMAP_CONFIG"] = str(demo / "vinemap.toml")
     settings = config.load().processing.model_copy(update={"model": model})
-    for uuid in uuids.values():
-        work = scratch / "work" / uuid
-        work.mkdir(parents=True)
+    for role, uuid in uuids.items():  # the reference first: the target registers onto its new map
+        src, work = demo / "work" / uuid, scratch / "work" / uuid
+        (work / "ingest").mkdir(parents=True)
+        for entry in (src / "ingest").iterdir():  # the prepared acquisition, its plan pointed at scratch
+            if entry.name != "acquisition.json":
+                (work / "ingest" / entry.name).symlink_to(entry.resolve())
+        plan = json.loads((src / "ingest" / "acquisition.json").read_text())
+        plan.update(acq_dir=str(work / "ingest"), work_dir=str(work))
+        if role == "target":
+            plan["reference_stocks"] = str(scratch / "work" / uuids["reference"] / "stocks" / "stocks.ply")
+        (work / "ingest" / "acquisition.json").write_text(json.dumps(plan))
         for kept in STAGES_KEPT:
-            (work / kept).symlink_to((demo / "work" / uuid / kept).resolve())
-        ctx = StageContext(acq_dir=work / "ingest", work_dir=work, settings=settings)
-        for module in (detect, dense, stocks):
-            module.run(ctx)
-    ply = {k: read_ply(scratch / "work" / u / "stocks" / "stocks.ply") for k, u in uuids.items()}
-    result = register.register(ply["reference"].points, ply["reference"].stock_id, ply["target"].points,
-                               ply["target"].stock_id, method="global")  # fmt: skip
-    stage_json = json.loads((scratch / "work" / uuids["target"] / "stocks" / "stocks.json").read_text())
-    centroid = {int(s["id"]): s["centroid"] for s in stage_json["stocks"]}  # as the register stage uses
-    placed = []
-    for t in result["target"]:
-        xyz = None
-        if t.get("transform") is not None:
-            c = np.append(np.asarray(centroid.get(int(t["id"]), t["centroid"]), float), 1.0)
-            xyz = (np.asarray(t["transform"], float) @ c)[:3]
-        placed.append({"target_index": int(t["id"]), "status": t["status"], "ordinal": t["match"], "xyz": xyz})
+            (work / kept).symlink_to((src / kept).resolve())
+        run_pipeline(StageContext(acq_dir=work / "ingest", work_dir=work, settings=settings), stages=STAGES_RUN)
+    result = json.loads((scratch / "work" / uuids["target"] / "register" / "result.json").read_text())
+    placed = [{"target_index": int(t["id"]), "status": t["status"], "ordinal": t["match"],
+               "xyz": registered_position(t) if t.get("transform") is not None else None}
+              for t in result["target"]]  # fmt: skip
     scenarios = {k: Scenario.load(demo / "sim" / f"scenario-{k}.json") for k in uuids}
     return demo_mod.judge(scratch, uuids, scenarios, placed)
 
@@ -97,22 +96,22 @@ def main() -> None:
     # stocks every model placed correctly, per demo, so that the pooled figures compare like with like
     common = [set.intersection(*(set(runs[str(m)][i]["residuals_m"]) for m in args.model))
               for i in range(len(args.demos))]  # fmt: skip
+    pooled = {m: np.array([runs[m][i]["residuals_m"][t] for i in range(len(args.demos)) for t in sorted(common[i])])
+              for m in runs}  # fmt: skip
     first = str(args.model[0])
     out: dict[str, Any] = {"demos": [str(d) for d in args.demos], "models": {}}
-    for m in map(str, args.model):
-        pooled = np.array([runs[m][i]["residuals_m"][t] for i in range(len(args.demos)) for t in sorted(common[i])])
+    for m, res in pooled.items():
         row: dict[str, Any] = {
             "identities_correct": sum(round(r["identity_correct_rate"] * r["identities_judged"]) for r in runs[m]),
             "identities_judged": sum(r["identities_judged"] for r in runs[m]),
-            "stocks_compared": len(pooled),
-            "residual_median_m": round(float(np.median(pooled)), 4) if len(pooled) else None,
-            "residual_mean_m": round(float(np.mean(pooled)), 4) if len(pooled) else None,
-            "residual_p90_m": round(float(np.percentile(pooled, 90)), 4) if len(pooled) else None,
+            "stocks_compared": len(res),
+            "residual_median_m": round(float(np.median(res)), 4) if len(res) else None,
+            "residual_mean_m": round(float(np.mean(res)), 4) if len(res) else None,
+            "residual_p90_m": round(float(np.percentile(res, 90)), 4) if len(res) else None,
             "per_demo_residual_median_m": [r["residual_median_m"] for r in runs[m]],
         }
         if m != first:
-            base = [runs[first][i]["residuals_m"][t] for i in range(len(args.demos)) for t in sorted(common[i])]
-            row["closer_than_first"] = int(np.sum(pooled < np.array(base)))
+            row["closer_than_first"] = int(np.sum(res < pooled[first]))
         out["models"][m] = row
     print(json.dumps(out))
 

@@ -70,7 +70,7 @@ def _write(conn: sqlite3.Connection, plan: Plan, result: dict, reflectance: dict
     else:
         ids = _target_stocks(conn, plan, targets, crs, now)
     for t in targets:
-        pos = _registered(t)
+        pos = registered_position(t)
         refl = reflectance.get(str(t["id"]), {})
         conn.execute(
             "INSERT INTO stock_observations (acquisition_id, stock_id, target_index, status, x, y, z, transform, "
@@ -95,7 +95,7 @@ def _status(t: dict) -> str:
     return t.get("status") or ("matched" if t.get("match") is not None else "new")
 
 
-def _registered(t: dict) -> tuple[float, float, float]:
+def registered_position(t: dict) -> tuple[float, float, float]:
     """The target stock's centroid mapped onto the reference: by its own transform, else by the row's
     deformation field (a new stock between matched ones), else where it was observed."""
     c = np.asarray(t["centroid"], dtype=float)
@@ -118,7 +118,7 @@ def _reference_stocks(conn: sqlite3.Connection, plan: Plan, targets: list[dict],
     }
     ids = {}
     for t in targets:
-        x, y, z = _registered(t)
+        x, y, z = registered_position(t)
         lon, lat = _lonlat((x, y, z), crs)
         if t["id"] in existing:
             conn.execute("UPDATE stocks SET x=?, y=?, z=?, lat=?, lon=? WHERE id=?", (x, y, z, lat, lon, existing[t["id"]]))
@@ -156,7 +156,7 @@ def _target_stocks(conn: sqlite3.Connection, plan: Plan, targets: list[dict], cr
             continue
         if status != "new":
             continue
-        x, y, z = _registered(t)
+        x, y, z = registered_position(t)
         near = [r[0] for r in later if (r[1] - x) ** 2 + (r[2] - y) ** 2 < NEW_STOCK_RADIUS_M**2]
         if near:
             ids[t["id"]] = near[0]
