@@ -6,7 +6,9 @@ georeference (symlinked into a scratch folder), the target registered onto the r
 the target's stocks are judged against the truth as the demo judges them (``vinemap.demo.judge``). The
 same captures for every model, so the comparison is not the run-to-run spread of live demos. Per model: identities,
 residual median / mean / p90 over the stocks every model placed correctly (pooled over the demos), and
-per demo; per model after the first, how many of those stocks it placed closer than the first model.
+per demo; the horizontal median (a map point is x, y) and the mean height error (map - truth: the
+centroid's height follows how far down the trunk and up the arms a mask reaches); per model after the
+first, how many of those stocks it placed closer than the first model, in 3D and horizontally.
 
 2D figures (``vinemap detect eval``) and 3D positions do not move together, so a detector is shipped only
 when its positions here are no worse than the shipped one's.
@@ -96,8 +98,11 @@ def main() -> None:
     # stocks every model placed correctly, per demo, so that the pooled figures compare like with like
     common = [set.intersection(*(set(runs[str(m)][i]["residuals_m"]) for m in args.model))
               for i in range(len(args.demos))]  # fmt: skip
-    pooled = {m: np.array([runs[m][i]["residuals_m"][t] for i in range(len(args.demos)) for t in sorted(common[i])])
-              for m in runs}  # fmt: skip
+    offsets = {m: np.array([runs[m][i]["offsets_m"][t] for i in range(len(args.demos)) for t in sorted(common[i])],
+                           float).reshape(-1, 3)
+               for m in runs}  # fmt: skip
+    pooled = {m: np.linalg.norm(o, axis=1) for m, o in offsets.items()}
+    flat = {m: np.linalg.norm(o[:, :2], axis=1) for m, o in offsets.items()}
     first = str(args.model[0])
     out: dict[str, Any] = {"demos": [str(d) for d in args.demos], "models": {}}
     for m, res in pooled.items():
@@ -108,10 +113,13 @@ def main() -> None:
             "residual_median_m": round(float(np.median(res)), 4) if len(res) else None,
             "residual_mean_m": round(float(np.mean(res)), 4) if len(res) else None,
             "residual_p90_m": round(float(np.percentile(res, 90)), 4) if len(res) else None,
+            "residual_horizontal_median_m": round(float(np.median(flat[m])), 4) if len(res) else None,
+            "height_error_mean_m": round(float(np.mean(offsets[m][:, 2])), 4) if len(res) else None,
             "per_demo_residual_median_m": [r["residual_median_m"] for r in runs[m]],
         }
         if m != first:
             row["closer_than_first"] = int(np.sum(res < pooled[first]))
+            row["closer_than_first_horizontally"] = int(np.sum(flat[m] < flat[first]))
         out["models"][m] = row
     print(json.dumps(out))
 

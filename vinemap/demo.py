@@ -120,8 +120,8 @@ def run(opts: DemoOptions, say: Say = print) -> DemoResult:
         say(f"stocks GeoJSON: {base}/api/v1/rows/{ROW}/stocks (Authorization: Bearer <token>)")
         s = result.summary
         say(f"stocks in truth {s['stocks_truth']}, found {s['stocks_found']}, identities correct "
-            f"{100 * s['identity_correct_rate']:.1f} %, residual median {100 * s['residual_median_m']:.1f} cm, "
-            f"p95 {100 * s['residual_p95_m']:.1f} cm, RTF {s['rtf']:.2f}")
+            f"{100 * s['identity_correct_rate']:.1f} %, residual median {100 * s['residual_median_m']:.1f} cm "
+            f"({100 * s['residual_horizontal_median_m']:.1f} cm horizontally), p95 {100 * s['residual_p95_m']:.1f} cm, RTF {s['rtf']:.2f}")
         if opts.serve_s > 0:
             say(f"serving for {'ever (Ctrl-C to stop)' if opts.serve_s == float('inf') else f'{opts.serve_s:.0f} s'}")
             with contextlib.suppress(KeyboardInterrupt):
@@ -366,7 +366,9 @@ def evaluate(out: Path, scenarios: dict[str, Any]) -> dict[str, Any]:
 def judge(out: Path, uuids: dict[str, str], scenarios: dict[str, Any], placed: list[dict[str, Any]]) -> dict[str, Any]:
     """``placed``: the target's stocks as registered (``target_index``, ``status``, ``ordinal`` of the
     matched reference stock, ``xyz`` on the map), judged against the truth; ``out / "work" / uuid`` holds
-    each pass's ``georef`` and ``stocks`` stages. ``residuals_m`` maps truth id -> residual."""
+    each pass's ``georef`` and ``stocks`` stages. ``residuals_m`` maps truth id -> residual (3D distance
+    to the truth's visible centroid), ``offsets_m`` truth id -> [dx, dy, dz] of the same (map - truth): on
+    the map a stock is a point (x, y), so the horizontal median is reported beside the 3D one."""
     from processing import recon_eval as ev
 
     truth = {}
@@ -396,9 +398,10 @@ def judge(out: Path, uuids: dict[str, str], scenarios: dict[str, Any], placed: l
             ok = t_id not in ref_truth_ids  # "new" is right only for a stock the reference never had
         correct += ok
         if o["status"] == "matched" and ok and o["xyz"] is not None:
-            residuals[t_id] = float(np.linalg.norm(np.asarray(o["xyz"], float) - centroids.visible[t_id]))
+            residuals[t_id] = np.asarray(o["xyz"], float) - centroids.visible[t_id]
     visible = {i for r in truth["target"][2].values() for i in r.get("visible", [])}
-    res = np.array(list(residuals.values())) if residuals else np.array([np.nan])
+    off = np.array(list(residuals.values())) if residuals else np.full((1, 3), np.nan)
+    res, flat = np.linalg.norm(off, axis=1), np.linalg.norm(off[:, :2], axis=1)
     return {
         "stocks_truth": len([s for s in truth["target"][0] if s.id in visible]),
         "stocks_found": len(placed),
@@ -406,7 +409,9 @@ def judge(out: Path, uuids: dict[str, str], scenarios: dict[str, Any], placed: l
         "identities_judged": judged,
         "residual_median_m": round(float(np.nanmedian(res)), 4),
         "residual_p95_m": round(float(np.nanpercentile(res, 95)), 4),
-        "residuals_m": {int(k): round(v, 4) for k, v in sorted(residuals.items())},
+        "residual_horizontal_median_m": round(float(np.nanmedian(flat)), 4),
+        "residuals_m": {int(k): round(float(np.linalg.norm(v)), 4) for k, v in sorted(residuals.items())},
+        "offsets_m": {int(k): [round(float(x), 4) for x in v] for k, v in sorted(residuals.items())},
     }
 
 
