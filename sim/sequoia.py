@@ -8,6 +8,8 @@ events carrying the capture's transaction id then CaptureComplete, the Parrot ve
 documented payloads, and device properties with descriptions. Its DeviceInfo is the one a real Sequoia
 (firmware 1.2.0) reports (libgphoto2's ``parrot-sequoia.txt``).
 
+Its files live in memory, or with ``card_dir`` also on disk (``internal/`` and ``sd/`` under it, loaded at
+start), so they outlive the process as a real camera's memory and SD card outlive a power cut.
 Timings default to instant; ``capture_latency_s`` and ``usb_mb_per_s`` make them realistic. Faults for the
 hardware-in-the-loop tests: ``unplug``/``replug``, ``stall``, ``busy``, ``store_full``, ``corrupt_next``,
 ``drop_next_event``, ``hang_next``, ``inject``. The driver reaches it by URL, ``sim://sequoia?...`` (see ``backend_from_url``).
@@ -15,10 +17,12 @@ hardware-in-the-loop tests: ``unplug``/``replug``, ``stall``, ``busy``, ``store_
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import importlib
 import io
 import logging
+import os
 import struct
 import threading
 import time
@@ -27,6 +31,7 @@ from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from datetime import UTC, datetime, timedelta
+from pathlib import Path
 from typing import Any
 from urllib.parse import parse_qsl, urlsplit
 
@@ -70,6 +75,7 @@ DEFAULT_SERIAL = "PISIMULATED0000001"  # the real pattern is PIXXXXXXXXXX00nnnn
 BANDS = ("RGB", "GRE", "RED", "REG", "NIR")
 INTERNAL_STORAGE = 0x00010001
 SD_STORAGE = 0x00020001
+_CARD_FOLDERS = {INTERNAL_STORAGE: "internal", SD_STORAGE: "sd"}  # under ``card_dir``
 # Operations whose command is followed by a host-to-device data phase.
 HOST_DATA_OPS = {
     ptp.OperationCode.SetDevicePropValue,
@@ -363,6 +369,7 @@ class VirtualSequoia:
         sunshine_source: Callable[[datetime], Sequence[int]] | None = None,
         name: str | None = None,
         files_listener: FilesListener | None = None,
+        card_dir: str | Path | None = None,
     ) -> None:
         if capture_latency_s < 0:
             raise ValueError("capture_latency_s must be >= 0")
@@ -394,6 +401,9 @@ class VirtualSequoia:
             )
         self.objects: dict[int, _Object] = {}
         self._next_handle = 1
+        self.card_dir = Path(card_dir) if card_dir is not None else None
+        if self.card_dir is not None:
+            self._load_card(self.card_dir)
         self._props = {
             code: ptp.DevicePropDesc(
                 code, dtype, writable, default, default, form,
@@ -915,11 +925,19 @@ class VirtualSequoia:
         return R.OK, (), None
 
     def _remove(self, handle: int) -> None:
-        o = self.objects.pop(handle, None)
+        o = self.objects.get(handle)
         if o is None:
             return
         for child in [h for h, c in self.objects.items() if c.parent == handle]:
-            self._remove(child)
+            self._remove(child)  # children first, while their paths on the card are whole
+        if self.card_dir is not None:
+            path = self._on_card(o)
+            if o.association:
+                with contextlib.suppress(OSError):
+                    path.rmdir()
+            else:
+                path.unlink(missing_ok=True)
+        del self.objects[handle]
         st = self.storages[o.storage_id]
         st.used -= len(o.data)
         st.handles.remove(handle)
@@ -1010,7 +1028,8 @@ class VirtualSequoia:
                 except Exception:  # a listener's bug must not break the camera
                     logger.exception("virtual Sequoia: files listener failed for capture %d", cap.index)
 
-    def _add_object(self, st: _Storage, parent: int, fmt: int, name: str, blob: bytes, date: str) -> _Object:
+    def _add_object(self, st: _Storage, parent: int, fmt: int, name: str, blob: bytes, date: str, *,
+                    persist: bool = True) -> _Object:
         obj = _Object(
             self._next_handle,
             st.storage_id,
@@ -1025,7 +1044,52 @@ class VirtualSequoia:
         self.objects[obj.handle] = obj
         st.handles.append(obj.handle)
         st.used += len(blob)
+        if self.card_dir is not None and persist:
+            self._write_card(obj)
         return obj
+
+    # -- the card on disk (``card_dir``)
+
+    def _on_card(self, obj: _Object) -> Path:
+        assert self.card_dir is not None
+        return self.card_dir / _CARD_FOLDERS[obj.storage_id] / self._path(obj)
+
+    def _write_card(self, obj: _Object) -> None:
+        path = self._on_card(obj)
+        if obj.association:
+            path.mkdir(parents=True, exist_ok=True)
+            return
+        tmp = path.with_name(path.name + ".tmp")
+        tmp.write_bytes(obj.data)
+        os.replace(tmp, path)  # a file is on the card whole or not at all
+
+    def _load_card(self, card: Path) -> None:
+        """The files a previous run left under ``card``: objects with new handles (PTP handles last one
+        session), folders before their files; the next capture opens a new NNNNSET, as after a boot."""
+        for storage_id, folder in _CARD_FOLDERS.items():
+            st = self.storages.get(storage_id)
+            root = card / folder
+            if st is None or not root.is_dir():
+                continue
+            parents = {root: 0}
+            for path in sorted(root.rglob("*")):
+                if path.name.endswith(".tmp"):
+                    path.unlink()  # torn by the cut: the camera never finished writing it
+                    continue
+                stamp = datetime.fromtimestamp(path.stat().st_mtime, UTC)
+                parent = parents[path.parent]
+                if path.is_dir():
+                    obj = self._add_object(st, parent, ptp.ObjectFormat.Association, path.name, b"",
+                                           ptp.format_datetime(stamp), persist=False)  # fmt: skip
+                    parents[path] = obj.handle
+                    if path.parent == root and path.name == "DCIM":
+                        st.dcim = obj.handle
+                    elif path.parent.name == "DCIM" and path.name[:4].isdigit():
+                        st.sets = max(st.sets, int(path.name[:4]) + 1)
+                    continue
+                fmt = ptp.ObjectFormat.EXIF_JPEG if path.suffix.upper() == ".JPG" else ptp.ObjectFormat.TIFF
+                self._add_object(st, parent, fmt, path.name, path.read_bytes(), ptp.format_datetime(stamp),
+                                 persist=False)  # fmt: skip
 
     def _folder_for_capture(self, st: _Storage, tid: int) -> int:
         """DCIM/NNNNSET/MMM: a set per boot, a sub-folder every ``folder_size`` captures (NNNN restarts)."""
@@ -1359,10 +1423,11 @@ def _load_callable(spec: str) -> Callable[..., Any]:
 
 
 def from_url(url: str) -> VirtualSequoia:
-    """``sim://sequoia?id=&latency=&mbps=&serial=&geotag=&sd=&folder_size=&start=&source=module:callable``.
+    """``sim://sequoia?id=&latency=&mbps=&serial=&geotag=&sd=&folder_size=&start=&card=&source=module:callable``.
 
     ``latency`` in seconds per capture, ``mbps`` in MB/s of bulk-IN (0: instant), ``start`` an ISO camera
-    clock, ``source`` an image source by import path. With ``id`` the camera is kept under that name, so
+    clock, ``card`` a folder holding the camera's files on disk (``card_dir``), ``source`` an image source by
+    import path. With ``id`` the camera is kept under that name, so
     a later open (a reconnect, another process part) finds the same files; without it each call makes a
     fresh camera. ``scenario=PATH`` (instead of ``source``) films a ``sim.scenario`` drive of the
     synthetic vineyard, with its sunshine and truth records (``sim.scenario.make_camera``).
@@ -1371,7 +1436,7 @@ def from_url(url: str) -> VirtualSequoia:
     if parts.scheme != "sim" or parts.netloc != "sequoia":
         raise ValueError(f"not a virtual Sequoia URL: {url!r}")
     q = dict(parse_qsl(parts.query, keep_blank_values=True))
-    known = {"id", "latency", "mbps", "serial", "geotag", "sd", "folder_size", "start", "source", "scenario"}
+    known = {"id", "latency", "mbps", "serial", "geotag", "sd", "folder_size", "start", "card", "source", "scenario"}
     unknown = set(q) - known
     if unknown:
         raise ValueError(f"{url!r}: unknown parameters {sorted(unknown)} (known: {sorted(known)})")
@@ -1388,6 +1453,8 @@ def from_url(url: str) -> VirtualSequoia:
             "sd_card": q.get("sd", "1") not in ("0", "false", "no"),
             "folder_size": int(q.get("folder_size", "200")),
         }
+        if q.get("card"):
+            kwargs["card_dir"] = q["card"]
         if q.get("start"):
             kwargs["start_time"] = datetime.fromisoformat(q["start"].replace("Z", "+00:00")).astimezone(UTC)
     except ValueError as err:

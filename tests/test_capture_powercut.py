@@ -1,9 +1,9 @@
 """Power cut: ``kill -9`` the real daemon process (``vinemap capture run`` on sim:// devices) mid-row, restart.
 
-The virtual camera lives inside the daemon's process, so the restarted daemon meets a fresh, empty camera
-(a real Sequoia keeps its SD card): files that were still on the camera at the kill are reported as no
-longer there. Resuming a half-downloaded file from a camera that survived is shown in
-``test_capture_daemon.py::test_interrupted_downloads_resume_in_the_next_daemon``.
+The virtual camera lives inside the daemon's process; its files are on disk (``card=``), as a real Sequoia
+keeps its SD card, so the restarted daemon finds the files that were still on the camera at the kill and
+downloads them: nothing taken is lost. Resuming a half-downloaded file from a camera that stayed up is
+shown in ``test_capture_daemon.py::test_interrupted_downloads_resume_in_the_next_daemon``.
 """
 
 from __future__ import annotations
@@ -42,7 +42,7 @@ port = "sim://gnss?speed=3&rate=20&errors=rtk&length=400&heading=35"
 silence_s = 1.0
 reconnect_min_s = 0.05
 [camera]
-url = "sim://sequoia?id=cam&mbps=3&source=tests.hil_mocks.capture_rig:small_source&chunk=16384"
+url = "sim://sequoia?id=cam&mbps=3&source=tests.hil_mocks.capture_rig:small_source&chunk=16384&card={tmp / 'card'}"
 timeout_s = 2.0
 [capture]
 socket = "{sock_dir / 'capture.sock'}"
@@ -166,10 +166,15 @@ def test_kill_9_mid_row_then_restart_and_resume(tmp_path: Path) -> None:
         assert st["state"] == "idle"
         human = second.cli("status")
         assert human.startswith("idle") and "camera ok" in human and "spacing 0.500 m" in human
-        # files left on the (fresh, empty) virtual camera: looked for, reported, nothing invented
-        wait_until(lambda: json.loads(second.cli("status", "--json"))["downloads"]["given_up"]
-                   + len(_query(tmp_path, "SELECT id FROM images WHERE downloaded=1")) >= len(images), 60,
-                   "the files left at the cut to be settled")  # fmt: skip
+        # the files left on the camera at the cut: found again on its card (new handles) and downloaded
+        wait_until(lambda: len(_query(tmp_path, "SELECT id FROM images WHERE downloaded=1")) >= len(images)
+                   or json.loads(second.cli("status", "--json"))["downloads"]["given_up"], 60,
+                   "the files left at the cut to be downloaded")  # fmt: skip
+        assert json.loads(second.cli("status", "--json"))["downloads"]["given_up"] == 0
+        assert left_at_cut, "the cut came after every file was down: nothing left to recover"
+        for im in left_at_cut:
+            body = (data / im["path"]).read_bytes()
+            assert body == _expected_bytes(body, im["band"]) and len(body) == im["size"]
         out = second.cli("start", "--resume")
         assert out.startswith("resumed: acquisition 1 row 4")
         wait_until(lambda: len(_query(tmp_path, "SELECT id FROM captures")) >= len(caps) + 10, 60, "more captures")
@@ -177,9 +182,7 @@ def test_kill_9_mid_row_then_restart_and_resume(tmp_path: Path) -> None:
         assert "idle" in out
         acq = _query(tmp_path, "SELECT * FROM acquisitions")[0]
         assert acq["state"] == "closed"
-        missing = len([im for im in left_at_cut if not (data / im["path"]).exists()])
-        if missing:
-            assert f"{missing} files missing" in acq["state_message"] or "files missing" in acq["state_message"]
+        assert "missing" not in acq["state_message"], acq["state_message"]
         final = _query(tmp_path, "SELECT * FROM captures ORDER BY id")
         assert [tuple(r[k] for k in KEY) for r in final][: len(caps)] == caps
         assert [r["seq"] for r in final] == list(range(len(final)))

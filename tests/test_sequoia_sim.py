@@ -319,3 +319,31 @@ def test_a_found_pyusb_device_is_enough() -> None:
     dev = usb.core.find(idVendor=0x19CF, idProduct=0x5039, backend=vs.backend)
     with Sequoia(dev) as cam:
         assert cam.device_info().model == "Sequoia"
+
+
+def test_files_on_the_card_outlive_the_camera(tmp_path: Path) -> None:
+    """With ``card_dir`` a new camera process (after a power cut) finds the files the last one took."""
+    card = tmp_path / "card"
+    with hil.virtual_camera(card_dir=card, image_source=hil.sized_source(700, 300)) as (vs, cam):
+        first = cam.capture(timeout=2)
+        before = vs.files()
+        bodies = {o.filename: vs.file_bytes(o.filename) for o in first.objects}
+    (card / "sd" / "DCIM" / "0000SET" / "000" / "IMG_torn_RGB.JPG.tmp").write_bytes(b"half")
+    with hil.virtual_camera(card_dir=card, image_source=hil.sized_source(700, 300)) as (vs, cam):
+        assert sorted(vs.files()) == sorted(before)  # the torn write is not a file
+        for name, body in bodies.items():
+            info = cam.find_object(name)
+            assert info is not None and cam.object_info(info.handle).filename == name
+            assert vs.file_bytes(name) == body
+        sd = next(s for s in cam.storages() if s.storage_id == simseq.SD_STORAGE)
+        assert sd.max_capacity - sd.free_space_bytes == 700 + 4 * 300
+        second = cam.capture(timeout=2)  # a boot opens a new set
+        assert [p.split("/")[1] for p, _ in vs.files()][::5] == ["0000SET", "0001SET"]
+        on_card = card / "sd" / next(p for p, _ in vs.files() if p.startswith("DCIM/0001SET/"))
+        assert on_card.name == second.objects[0].filename and on_card.stat().st_size == 700
+        cam.transport.transaction(OP.DeleteObject, (second.handles[0], 0))
+        assert not on_card.exists()
+        cam.transport.transaction(OP.FormatStore, (simseq.SD_STORAGE,))
+    assert not any((card / "sd").iterdir())  # formatting empties the card
+    with Sequoia.open(f"sim://sequoia?card={card}&sd=1") as cam:
+        assert cam.object_handles(simseq.SD_STORAGE) == []
