@@ -2,7 +2,8 @@
 
 Rows are written in one transaction (all or nothing, and again from scratch when a job is re-run):
 - a reference acquisition creates its row's stocks (one persistent id each, never reused) and becomes the
-  row's reference map;
+  row's reference map; one promoted by an admin after it was published as a target keeps the ids it had
+  (``map_ids``: its stocks are the map now, so identities go on through the promotion);
 - a target's matched stocks take the id of their reference stock; an unmatched one takes the id of a stock
   first seen by an earlier target within ``NEW_STOCK_RADIUS_M`` of it, else a new id; reference stocks it
   did not see are recorded as missing for that date.
@@ -53,6 +54,7 @@ def _load(path: Path) -> Any:
 def _write(conn: sqlite3.Connection, plan: Plan, result: dict, reflectance: dict, crs: Any) -> None:
     now = dt.datetime.now(dt.UTC).isoformat(timespec="seconds")
     acq = plan.acquisition_id
+    had = map_ids(conn, acq)  # before its observations are replaced
     conn.execute("DELETE FROM stock_observations WHERE acquisition_id=?", (acq,))
     conn.execute(
         "UPDATE acquisitions SET row=?, row_assigned_by=?, row_margin_m=?, row_needs_confirmation=?, gnss_grade=? "
@@ -61,7 +63,7 @@ def _write(conn: sqlite3.Connection, plan: Plan, result: dict, reflectance: dict
     )
     targets = result["target"]
     if plan.role == "reference":
-        ids = _reference_stocks(conn, plan, targets, crs, now)
+        ids = _reference_stocks(conn, plan, targets, crs, now, had)
         conn.execute(
             "INSERT INTO rows (name, reference_acquisition_id, crs, created_at) VALUES (?, ?, ?, ?) "
             "ON CONFLICT (name) DO UPDATE SET reference_acquisition_id=excluded.reference_acquisition_id, crs=excluded.crs",
@@ -81,9 +83,7 @@ def _write(conn: sqlite3.Connection, plan: Plan, result: dict, reflectance: dict
         )
     if plan.role != "reference" and plan.reference_acquisition_id is not None:
         seen = {ids.get(t["id"]) for t in targets}
-        for (stock_id,) in conn.execute(
-            "SELECT id FROM stocks WHERE row=? AND created_acquisition_id=?", (plan.row, plan.reference_acquisition_id)
-        ).fetchall():
+        for stock_id in sorted(set(map_ids(conn, plan.reference_acquisition_id).values())):
             if stock_id not in seen:
                 conn.execute(
                     "INSERT INTO stock_observations (acquisition_id, stock_id, status) VALUES (?, ?, 'missing')",
@@ -110,12 +110,26 @@ def _lonlat(xyz: tuple[float, float, float], crs: Any) -> tuple[float, float]:
     return float(lon), float(lat)
 
 
-def _reference_stocks(conn: sqlite3.Connection, plan: Plan, targets: list[dict], crs: Any, now: str) -> dict[int, int]:
-    """Persistent ids of the reference's stocks, created once (a re-run keeps them, moving their positions)."""
-    existing = {
-        r[0]: r[1]
-        for r in conn.execute("SELECT ordinal, id FROM stocks WHERE created_acquisition_id=?", (plan.acquisition_id,))
-    }
+def map_ids(conn: sqlite3.Connection, acquisition_id: int) -> dict[int, int]:
+    """Stock index of an acquisition -> persistent id, as its last publish gave them: the stocks it created
+    (as a reference, or new ones as a target) and those it matched on its reference (as a target)."""
+    ids = {
+        int(r[0]): int(r[1])
+        for r in conn.execute(
+            "SELECT target_index, stock_id FROM stock_observations WHERE acquisition_id=? "
+            "AND target_index IS NOT NULL AND stock_id IS NOT NULL", (acquisition_id,))
+    }  # fmt: skip
+    for ordinal, stock_id in conn.execute(
+        "SELECT ordinal, id FROM stocks WHERE created_acquisition_id=? AND ordinal IS NOT NULL", (acquisition_id,)
+    ):
+        ids[int(ordinal)] = int(stock_id)
+    return ids
+
+
+def _reference_stocks(conn: sqlite3.Connection, plan: Plan, targets: list[dict], crs: Any, now: str,
+                      existing: dict[int, int]) -> dict[int, int]:  # fmt: skip
+    """Persistent ids of the reference's stocks: ``existing`` ones kept (a re-run, or a promoted target's),
+    their positions moved to this map; the others created."""
     ids = {}
     for t in targets:
         x, y, z = registered_position(t)
@@ -137,16 +151,11 @@ def _target_stocks(conn: sqlite3.Connection, plan: Plan, targets: list[dict], cr
     ids: dict[int, int] = {}
     if plan.reference_acquisition_id is None:
         return ids  # no map to take identities from yet
-    by_ordinal = {
-        r[0]: r[1]
-        for r in conn.execute(
-            "SELECT ordinal, id FROM stocks WHERE created_acquisition_id=?", (plan.reference_acquisition_id,)
-        )
-    }
+    by_ordinal = map_ids(conn, plan.reference_acquisition_id)
     conn.execute("DELETE FROM stocks WHERE created_acquisition_id=?", (plan.acquisition_id,))
-    later = conn.execute(
-        "SELECT id, x, y FROM stocks WHERE row=? AND created_acquisition_id<>?", (plan.row, plan.reference_acquisition_id)
-    ).fetchall()
+    on_map = set(by_ordinal.values())
+    later = [r for r in conn.execute("SELECT id, x, y FROM stocks WHERE row=?", (plan.row,)).fetchall()
+             if r[0] not in on_map]  # stocks first seen by targets, or dropped from a promoted map  # fmt: skip
     for t in targets:
         status = _status(t)
         if status == "fragment":
