@@ -4,8 +4,9 @@
 2. DBSCAN (Open3D ``cluster_dbscan``, ``settings.dbscan_eps_m`` = 0.30 m as the paper).
 3. A cluster holding several trunks (neighbours joined by their cordon arms, or a pair grown close
    together) is split: the lower part of the cluster is clustered again at trunk scale; two or more
-   trunks standing apart split it at the midpoints between them along the row. Trunks too close to be
-   told apart (a pair) keep one stock flagged ``merged``; stocks split from a cluster whose trunks stand
+   trunks standing apart split it at the midpoints between them along the row. Trunk pieces closer than
+   ``MIN_TRUNK_SPLIT_M`` are one trunk, so each stock has one; a stock much wider along the row than the
+   others (two trunks too close to tell apart) is flagged ``wide``. Stocks split from a cluster whose trunks stand
    closer than ``PAIR_M`` are flagged ``pair``, and a pair's centroid is that of the share grown from its
    trunk through neighbouring voxels (``grow_from_trunks``): a pair's arms cross the midpoint. A trunk
    standing inside another cluster's stretch of the row, on its ground (its top hidden by leaves, its
@@ -63,7 +64,6 @@ class StockRecord:
     voxels: int
     along_m: float  # centroid position along the row axis
     extent_along_m: float
-    trunks: int
     flags: list[str] = field(default_factory=list)
     fragments: list[int] = field(default_factory=list)
 
@@ -153,7 +153,6 @@ def find_trunks(vox: np.ndarray, s: np.ndarray) -> list[tuple[float, np.ndarray]
 @dataclass
 class Cluster:
     members: np.ndarray  # voxel indices
-    trunks: int
     flags: list[str]
     wood: np.ndarray | None = None  # a pair's stock: voxel indices grown from its trunk, for its centroid
 
@@ -222,7 +221,7 @@ def split_clusters(vox: np.ndarray, labels: np.ndarray, s: np.ndarray, across: n
             flags[key] = sorted(set(flags.get(key, [])) | {"split"} | ({"pair"} if near and min(near) < PAIR_M else set()))
             if grown is not None and "pair" in flags[key] and (grown == j).any():
                 woods[key] = idx[grown == j]
-    return [Cluster(np.concatenate(parts), 1, flags[key], woods.get(key)) for key, parts in shares.items()]
+    return [Cluster(np.concatenate(parts), flags[key], woods.get(key)) for key, parts in shares.items()]
 
 
 def guest_trunks(g: int, idx: np.ndarray, standing: list[tuple[float, np.ndarray, tuple[int, int], float, float]],
@@ -299,7 +298,7 @@ def make_stocks(points: np.ndarray, *, voxel_m: float = 0.02, eps_m: float = 0.3
         rec = StockRecord(
             id=0, centroid=side_centroid(vox[c.wood] if c.wood is not None else P, d, voxel_m).tolist(), base=base, height_m=float(np.percentile(P[:, 2], 99) - zb),
             axis=principal_axis(P).tolist(), points=npts, voxels=len(P), along_m=float(np.median(ss)),
-            extent_along_m=float(np.percentile(ss, 99) - np.percentile(ss, 1)), trunks=c.trunks, flags=list(c.flags),
+            extent_along_m=float(np.percentile(ss, 99) - np.percentile(ss, 1)), flags=list(c.flags),
         )
         if is_frag[k]:
             rec.flags.append("fragment")
@@ -309,7 +308,7 @@ def make_stocks(points: np.ndarray, *, voxel_m: float = 0.02, eps_m: float = 0.3
             rec.id = len(stocks) + 1
             stocks.append(rec)
             ids[c.members] = rec.id
-    _flag_merged(stocks)
+    _flag_wide(stocks)
     for f in frags:  # attach each fragment to the nearest stock along the row
         if stocks:
             near = min(stocks, key=lambda r: abs(r.along_m - f.along_m))
@@ -319,14 +318,14 @@ def make_stocks(points: np.ndarray, *, voxel_m: float = 0.02, eps_m: float = 0.3
     return stocks, frags, row, vox, ids
 
 
-def _flag_merged(stocks: list[StockRecord]) -> None:
-    """A stock much wider along the row than the others holds trunks too close to split: ``merged``."""
+def _flag_wide(stocks: list[StockRecord]) -> None:
+    """A stock much wider along the row than the others holds trunks too close to split: ``wide``."""
     single = [r.extent_along_m for r in stocks if "split" not in r.flags]
     if len(single) < 3:
         return
     typical = float(np.median(single))
     for r in stocks:
-        if r.trunks == 1 and "split" not in r.flags and r.extent_along_m > 1.8 * typical and r.extent_along_m > 0.6:
+        if "split" not in r.flags and r.extent_along_m > 1.8 * typical and r.extent_along_m > 0.6:
             r.flags.append("wide")
 
 
