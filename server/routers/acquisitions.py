@@ -84,6 +84,9 @@ def stop(who: CanControl, ctx: Ctx) -> ControlReply:
     response_model=PromoteResult,
     responses={409: {"model": ErrorResponse, "description": "Not closed, or no row assigned."}},
     summary="Make a closed acquisition its row's reference map",
+    description="Later acquisitions of the row are registered onto this one's stocks. Its stocks keep the "
+    "persistent ids they already have; a stock of the old map it did not see keeps its id and takes it back "
+    "when a later acquisition finds it again. Acquisitions processed before are not re-processed.",
 )
 def promote(
     who: IsAdmin, ctx: Ctx, conn: Reader, acquisition_id: Annotated[int, id_path("Acquisition")]
