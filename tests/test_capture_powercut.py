@@ -42,7 +42,7 @@ port = "sim://gnss?speed=3&rate=20&errors=rtk&length=400&heading=35"
 silence_s = 1.0
 reconnect_min_s = 0.05
 [camera]
-url = "sim://sequoia?id=cam&mbps=3&source=tests.hil_mocks.capture_rig:small_source&chunk=16384&card={tmp / 'card'}"
+url = "sim://sequoia?id=cam&mbps=0.5&source=tests.hil_mocks.capture_rig:small_source&chunk=16384&card={tmp / 'card'}"
 timeout_s = 2.0
 [capture]
 socket = "{sock_dir / 'capture.sock'}"
@@ -171,7 +171,7 @@ def test_kill_9_mid_row_then_restart_and_resume(tmp_path: Path) -> None:
                    or json.loads(second.cli("status", "--json"))["downloads"]["given_up"], 60,
                    "the files left at the cut to be downloaded")  # fmt: skip
         assert json.loads(second.cli("status", "--json"))["downloads"]["given_up"] == 0
-        assert left_at_cut, "the cut came after every file was down: nothing left to recover"
+        assert left_at_cut, "the cut came after every file was down: nothing left to recover"  # 0.5 MB/s: ~half
         for im in left_at_cut:
             body = (data / im["path"]).read_bytes()
             assert body == _expected_bytes(body, im["band"]) and len(body) == im["size"]
