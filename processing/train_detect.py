@@ -52,6 +52,7 @@ class TrainConfig:
     sigma_px: float = 5.0  # centre heatmap Gaussian, working pixels
     val_every_s: float = 300.0
     init: str | None = None  # a .pt state dict of an earlier run (same or narrower base) to continue from
+    device: str = "cpu"  # torch device of the network: "cuda" trains on a GPU (augmentation stays on the CPU)
 
 
 # -- data ---------------------------------------------------------------------------------------------
@@ -341,15 +342,16 @@ def predict(net: Any, images: np.ndarray, batch: int = 16) -> tuple[np.ndarray, 
     mode, each averaged with its mirror's as the exported contract's ``flip_average`` has the detector do."""
     torch = _import_torch()
     net.eval()
+    dev = next(net.parameters()).device
     probs, centers, offsets = [], [], []
     with torch.no_grad():
         for i in range(0, len(images), batch):
-            x = torch.from_numpy(to_input(images[i : i + batch]))
+            x = torch.from_numpy(to_input(images[i : i + batch])).to(dev)
             y, m = net(x), net(torch.flip(x, dims=[3])).flip(dims=[3])
             m[:, 2] = -m[:, 2]  # a mirrored offset's dx points the other way
-            probs.append(0.5 * (torch.sigmoid(y[:, 0]) + torch.sigmoid(m[:, 0])).numpy())
-            centers.append(0.5 * (y[:, 1].clamp(0, 1) + m[:, 1].clamp(0, 1)).numpy())
-            offsets.append((0.5 * (y[:, 2:4] + m[:, 2:4]) * OFFSET_SCALE).numpy())
+            probs.append(0.5 * (torch.sigmoid(y[:, 0]) + torch.sigmoid(m[:, 0])).cpu().numpy())
+            centers.append(0.5 * (y[:, 1].clamp(0, 1) + m[:, 1].clamp(0, 1)).cpu().numpy())
+            offsets.append((0.5 * (y[:, 2:4] + m[:, 2:4]) * OFFSET_SCALE).cpu().numpy())
     return np.concatenate(probs), np.concatenate(centers), np.concatenate(offsets)
 
 
@@ -462,6 +464,7 @@ def train(
     """Train on ``data``; pick the thresholds on ``val`` (else on the training images); export to ``out``."""
     torch = _import_torch()
     cfg = cfg or TrainConfig()
+    dev = _device(torch, cfg.device)
     size = (cfg.width, cfg.height)
     torch.set_num_threads(cfg.threads or cpu_count())
     torch.manual_seed(cfg.seed)
@@ -482,6 +485,7 @@ def train(
         except (OSError, RuntimeError, KeyError) as err:
             raise TrainError(f"cannot continue from {cfg.init}: {err}") from err
         log(f"continuing from {cfg.init}")
+    net = net.to(dev)
     n_params = sum(p.numel() for p in net.parameters())
     opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     budget = cfg.minutes * 60.0
@@ -513,10 +517,10 @@ def train(
                 ms.append(m)
                 hs.append(heat)
                 os_.append(np.concatenate([off, offset_weights(ids)[None]]))
-            x = torch.from_numpy(to_input(np.stack(xs)))
-            mask_t = torch.from_numpy(np.stack(ms))[:, None]
-            heat_t = torch.from_numpy(np.stack(hs))[:, None]
-            off_t = torch.from_numpy(np.stack(os_))
+            x = torch.from_numpy(to_input(np.stack(xs))).to(dev)
+            mask_t = torch.from_numpy(np.stack(ms))[:, None].to(dev)
+            heat_t = torch.from_numpy(np.stack(hs))[:, None].to(dev)
+            off_t = torch.from_numpy(np.stack(os_)).to(dev)
             net.train()
             parts = _loss(torch, net(x), mask_t, heat_t, off_t)
             loss = parts[0] + parts[1] + parts[2]
@@ -550,6 +554,7 @@ def train(
         _contract(cfg, threshold, center_threshold, description), center_nms_px=int(params["center_nms_px"])
     )
     out = Path(out)
+    net = net.cpu()  # export and the onnxruntime check run on the CPU
     export_onnx(net, out, contract, sample=pick.images[: min(4, len(pick.images))])
     torch.save(net.state_dict(), out.with_suffix(".pt"))  # to continue training (--init)
     return {
@@ -566,6 +571,16 @@ def train(
         "seconds": round(time.monotonic() - t0, 1),
         "config": asdict(cfg),
     }
+
+
+def _device(torch: Any, name: str) -> Any:
+    try:
+        dev = torch.device(name)
+    except RuntimeError as err:
+        raise TrainError(f"unknown torch device {name!r}: {err}") from err
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise TrainError(f"device {name!r}: this torch build sees no CUDA GPU (torch {torch.__version__})")
+    return dev
 
 
 HARD_PIXEL_SHARE = 0.05  # the mask loss adds the mean BCE of each image's hardest 5 % of pixels

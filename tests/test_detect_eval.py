@@ -298,6 +298,17 @@ def test_training_recipe_exports_a_contract_model(tmp_path: Path) -> None:
     assert out.with_suffix(".pt").exists()  # weights to continue from (--init)
 
 
+def test_training_on_a_device_torch_lacks_is_refused_before_any_work(tmp_path: Path) -> None:
+    torch = pytest.importorskip("torch")
+    from processing.train_detect import TrainConfig, TrainError, train
+
+    for name, message in (("tpu9", "unknown torch device"), ("cuda", "sees no CUDA GPU")):
+        if name == "cuda" and torch.cuda.is_available():
+            continue  # a machine with a GPU trains there instead
+        with pytest.raises(TrainError, match=message):
+            train([tmp_path / "absent"], tmp_path / "m.onnx", TrainConfig(device=name), log=lambda m: None)
+
+
 def test_a_narrow_network_widens_into_one_that_computes_the_same_maps() -> None:
     torch = pytest.importorskip("torch")
     from processing.train_detect import TrainError, build_net, widen_state

@@ -138,6 +138,8 @@ def eval_cmd(model: Path | None, data: tuple[Path, ...], image_root: Path | None
 @click.option("--lr", type=float, default=3e-3, show_default=True)
 @click.option("--width", "base", type=int, default=16, show_default=True, help="Channels of the first level.")
 @click.option("--threads", type=int, default=None, help="torch threads (default: all cores).")
+@click.option("--device", default="cpu", show_default=True,
+              help="torch device of the network, e.g. cuda (a GPU; augmentation stays on the CPU).")  # fmt: skip
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--init", "init", type=click.Path(exists=True, dir_okay=False), default=None,
               help="Continue from the .pt weights an earlier run wrote beside its ONNX file; a narrower "
@@ -146,7 +148,8 @@ def eval_cmd(model: Path | None, data: tuple[Path, ...], image_root: Path | None
               help="Folder of a COCO file's images.")  # fmt: skip
 def train_cmd(data: tuple[Path, ...], out: Path, val: tuple[Path, ...], size: str, minutes: float,
               epochs: int | None, batch: int, crop: str, val_every: float, lr: float, base: int,
-              threads: int | None, seed: int, init: str | None, image_root: Path | None) -> None:  # fmt: skip
+              threads: int | None, device: str, seed: int, init: str | None,
+              image_root: Path | None) -> None:  # fmt: skip
     """Train a small U-Net on labelled DATA (synthetic pass folders or COCO JSON) and export it to
     ONNX. Needs the [train] extra (pip install torch==2.13.0)."""
     from processing.train_detect import TrainConfig, TrainError, train
@@ -159,7 +162,7 @@ def train_cmd(data: tuple[Path, ...], out: Path, val: tuple[Path, ...], size: st
     except ValueError as err:
         raise click.BadParameter("expected WxH, e.g. 320x240") from err
     cfg = TrainConfig(width=w, height=h, minutes=minutes, epochs=epochs, batch=batch, lr=lr, base=base,
-                      threads=threads, seed=seed, crop=crop_wh, val_every_s=val_every, init=init)  # type: ignore[arg-type]  # fmt: skip
+                      threads=threads, seed=seed, crop=crop_wh, val_every_s=val_every, init=init, device=device)  # type: ignore[arg-type]  # fmt: skip
     try:
         result = train(list(data), out, cfg, val=list(val), image_root=image_root, log=click.echo)
     except TrainError as err:
