@@ -36,11 +36,10 @@ def extremities(model: Path, samples: list, min_px: int) -> dict[str, float]:
     from processing.detect import Detector, read_rgb
 
     det = Detector(model)
-    min_size = None if det.contract.resize == "tile" else det.input_size
     below = predicted = 0
     missed = {"top": [0, 0], "bottom": [0, 0]}  # missed, truth pixels
     for s in samples:
-        rgb, size = read_rgb(s.image, min_size)
+        rgb, size = read_rgb(s.image, det.decode_size)
         truth, _ = s.truth()
         (d,) = det.detect([rgb], [size])
         pred, stock = d.mask > 0, truth > 0

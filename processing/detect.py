@@ -223,6 +223,12 @@ class Detector:
     def input_size(self) -> tuple[int, int]:
         return self.contract.width, self.contract.height
 
+    @property
+    def decode_size(self) -> tuple[int, int] | None:
+        """The smallest size ``read_rgb`` may decode images at for this model: its input size when it
+        resizes, None (full size) when it tiles."""
+        return None if self.contract.resize == "tile" else self.input_size
+
     def describe(self) -> dict[str, Any]:
         return {
             "path": str(self.path),
@@ -602,8 +608,7 @@ def detect_images(
             out_dir, inst_path, len(images), skipped, _count(records, names), time.monotonic() - t0
         )
     detector = model if isinstance(model, Detector) else Detector(model, threads=threads)
-    c = detector.contract
-    min_size = None if c.resize == "tile" else detector.input_size
+    min_size = detector.decode_size
     done = skipped
     doc = {"model": detector.describe(), "images": records}
     progress(done / max(1, len(images)), f"detecting stocks in {len(todo)} images")

@@ -234,7 +234,7 @@ def evaluate(
         raise ValueError(f"scope must be 'all' or 'row', got {scope!r}")
     t0 = time.monotonic()
     samples = list(samples)
-    min_size = None if detector.contract.resize == "tile" else detector.input_size
+    min_size = detector.decode_size
     inter = union = 0
     per_image: list[float] = []
     scored: list[_Scored] = []

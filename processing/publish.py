@@ -70,7 +70,8 @@ def _write(conn: sqlite3.Connection, plan: Plan, result: dict, reflectance: dict
             (plan.row, acq, crs.to_string(), now),
         )
     else:
-        ids = _target_stocks(conn, plan, targets, crs, now)
+        reference_map = {} if plan.reference_acquisition_id is None else map_ids(conn, plan.reference_acquisition_id)
+        ids = _target_stocks(conn, plan, targets, crs, now, reference_map)
     for t in targets:
         pos = registered_position(t)
         refl = reflectance.get(str(t["id"]), {})
@@ -83,7 +84,7 @@ def _write(conn: sqlite3.Connection, plan: Plan, result: dict, reflectance: dict
         )
     if plan.role != "reference" and plan.reference_acquisition_id is not None:
         seen = {ids.get(t["id"]) for t in targets}
-        for stock_id in sorted(set(map_ids(conn, plan.reference_acquisition_id).values())):
+        for stock_id in sorted(set(reference_map.values())):
             if stock_id not in seen:
                 conn.execute(
                     "INSERT INTO stock_observations (acquisition_id, stock_id, status) VALUES (?, ?, 'missing')",
@@ -147,11 +148,12 @@ def _reference_stocks(conn: sqlite3.Connection, plan: Plan, targets: list[dict],
     return ids
 
 
-def _target_stocks(conn: sqlite3.Connection, plan: Plan, targets: list[dict], crs: Any, now: str) -> dict[int, int]:
+def _target_stocks(conn: sqlite3.Connection, plan: Plan, targets: list[dict], crs: Any, now: str,
+                   by_ordinal: dict[int, int]) -> dict[int, int]:  # fmt: skip
+    """Persistent ids of a target's stocks; ``by_ordinal`` is its reference's (``map_ids``)."""
     ids: dict[int, int] = {}
     if plan.reference_acquisition_id is None:
         return ids  # no map to take identities from yet
-    by_ordinal = map_ids(conn, plan.reference_acquisition_id)
     conn.execute("DELETE FROM stocks WHERE created_acquisition_id=?", (plan.acquisition_id,))
     on_map = set(by_ordinal.values())
     later = [r for r in conn.execute("SELECT id, x, y FROM stocks WHERE row=?", (plan.row,)).fetchall()

@@ -385,7 +385,7 @@ def judge(out: Path, uuids: dict[str, str], scenarios: dict[str, Any], placed: l
     tgt_truth = tied["target"]
     ref_truth_ids = set(ref_truth.values())
     correct = judged = 0
-    residuals = {}
+    offsets = {}  # truth id -> map - truth
     centroids = truth["target"][1]
     for o in placed:
         t_id = tgt_truth.get(o["target_index"])
@@ -398,9 +398,9 @@ def judge(out: Path, uuids: dict[str, str], scenarios: dict[str, Any], placed: l
             ok = t_id not in ref_truth_ids  # "new" is right only for a stock the reference never had
         correct += ok
         if o["status"] == "matched" and ok and o["xyz"] is not None:
-            residuals[t_id] = np.asarray(o["xyz"], float) - centroids.visible[t_id]
+            offsets[t_id] = np.asarray(o["xyz"], float) - centroids.visible[t_id]
     visible = {i for r in truth["target"][2].values() for i in r.get("visible", [])}
-    off = np.array(list(residuals.values())) if residuals else np.full((1, 3), np.nan)
+    off = np.array(list(offsets.values())) if offsets else np.full((1, 3), np.nan)
     res, flat = np.linalg.norm(off, axis=1), np.linalg.norm(off[:, :2], axis=1)
     return {
         "stocks_truth": len([s for s in truth["target"][0] if s.id in visible]),
@@ -410,8 +410,8 @@ def judge(out: Path, uuids: dict[str, str], scenarios: dict[str, Any], placed: l
         "residual_median_m": round(float(np.nanmedian(res)), 4),
         "residual_p95_m": round(float(np.nanpercentile(res, 95)), 4),
         "residual_horizontal_median_m": round(float(np.nanmedian(flat)), 4),
-        "residuals_m": {int(k): round(float(np.linalg.norm(v)), 4) for k, v in sorted(residuals.items())},
-        "offsets_m": {int(k): [round(float(x), 4) for x in v] for k, v in sorted(residuals.items())},
+        "residuals_m": {int(k): round(float(np.linalg.norm(v)), 4) for k, v in sorted(offsets.items())},
+        "offsets_m": {int(k): [round(float(x), 4) for x in v] for k, v in sorted(offsets.items())},
     }
 
 
