@@ -55,3 +55,7 @@ class StoreFull(OperationFailed):
 
 class Unsupported(OperationFailed):
     """The device does not support this operation (not in OperationsSupported, or answered so)."""
+
+
+class GnssError(DeviceError):
+    """A GNSS receiver that cannot be used (bad URL, port that never opens)."""

@@ -23,6 +23,7 @@ from typing import Any
 
 import serial
 
+from device.errors import GnssError
 from device.nmea import COUNT_KINDS, PARTITION, Engine, Fix, NmeaParser, parse_lines, wall_now
 
 __all__ = [
@@ -35,10 +36,6 @@ logger = logging.getLogger(__name__)
 # "sim://gnss?..." resolves to sim/protocol_sim.py by name only: the device room imports nothing of ours.
 if "sim" not in serial.protocol_handler_packages:
     serial.protocol_handler_packages.append("sim")
-
-
-class GnssError(Exception):
-    """A GNSS receiver that cannot be used (bad URL, port that never opens)."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -83,11 +80,10 @@ def interpolate(fixes: Sequence[Fix], t_mono: float) -> Fix:
     span = b.recv_mono - a.recv_mono
     w = (t_mono - a.recv_mono) / span if span > 0 else 0.0
     near = a if w < 0.5 else b
-    when = a.time + (b.time - a.time) * w if a.time is not None and b.time is not None else None
-    tod = round(a.tod_us + (b.tod_us - a.tod_us) * w) if b.tod_us >= a.tod_us else near.tod_us
+    when = a.time + (b.time - a.time) * w
     return replace(
         near,
-        utc=_utc_of(when, tod),
+        utc=when.astimezone(dt.UTC).isoformat(timespec="milliseconds").replace("+00:00", "Z"),
         time=when,
         lat=_lerp(a.lat, b.lat, w),
         lon=_lerp_lon(a.lon, b.lon, w),
@@ -97,7 +93,8 @@ def interpolate(fixes: Sequence[Fix], t_mono: float) -> Fix:
         sigma_lon_m=_max(a.sigma_lon_m, b.sigma_lon_m),
         sigma_alt_m=_max(a.sigma_alt_m, b.sigma_alt_m),
         recv_mono=t_mono,
-        tod_us=tod,
+        tod_us=((when.hour * 60 + when.minute) * 60 + when.second) * 1_000_000 + when.microsecond,
+        date_source=a.date_source if a.date_source == b.date_source else "host",
     )
 
 
@@ -123,13 +120,6 @@ _QUALITY_RANK = {4: 6, 5: 5, 2: 4, 3: 4, 1: 3, 6: 2, 7: 1, 8: 1, 0: 0}
 
 def _worse_quality(a: int, b: int) -> int:
     return a if _QUALITY_RANK.get(a, 0) <= _QUALITY_RANK.get(b, 0) else b
-
-
-def _utc_of(when: dt.datetime | None, tod: int) -> str:
-    if when is not None:
-        return when.astimezone(dt.UTC).isoformat(timespec="milliseconds").replace("+00:00", "Z")
-    ms = tod // 1000
-    return f"{ms // 3_600_000:02d}:{ms // 60_000 % 60:02d}:{ms // 1000 % 60:02d}.{ms % 1000:03d}"
 
 
 # -- the receiver thread -----------------------------------------------------------------------------------

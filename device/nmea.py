@@ -1,9 +1,20 @@
-"""NMEA 0183 in, one :class:`Fix` per epoch out: the line framer and sentence decoder of the GNSS driver.
+"""NMEA 0183 in, one :class:`Fix` per epoch out: the sentence decoder and epoch dating of the GNSS driver.
 
-:class:`NmeaParser` frames lines, checks checksums, decodes the sentences that carry a fix (GGA, RMC, VTG,
-GST, GSA, ZDA, plus GLL and GNS) from any talker (GP, GN, GL, GA, GB, BD, ...) and merges them into one fix
-per epoch, an epoch being a run of sentences with the same UTC time of day. Nothing on the line is fatal:
+:class:`NmeaParser` takes the sentences that :class:`~device.nmea_frame.Framer` finds in the byte stream
+(resynchronised on every ``$``, checksums checked), decodes those that carry a fix (GGA, RMC, VTG, GST,
+GSA, ZDA, plus GLL and GNS) from any talker (GP, GN, GL, GA, GB, BD, ...) and merges them into one fix per
+epoch, an epoch being a run of sentences with the same UTC time of day. Nothing on the line is fatal:
 every frame is counted by what it turned out to be.
+
+Every fix carries a full UTC date-time. Only RMC and ZDA carry the date; a receiver often sends GGA or GLL
+epochs before its first RMC (a u-blox rover at start-up). Such an epoch is *held* until a date is known,
+then dated from the first dated epoch after it: the date that puts it nearest before that epoch, so a
+held 23:59:59.8 followed by a first RMC at 00:00:00.0 on the 5th is the 4th. Once a date is known, later
+undated epochs (a GGA-only stream) take it, plus a day where the time of day goes back by more than
+12 hours (midnight passed). Where no date comes within ``hold_s`` seconds of GNSS time (a receiver set to
+GGA only), or by ``flush`` (the end of a recorded log), the held epochs are dated from the host's clock at
+their reception (the date nearest to it, which is right while the host clock is within 12 hours) and say
+so: ``date_source == "host"``, against ``"gnss"`` for the rest. ``hold_s=None`` holds until ``flush``.
 
 Counts (``NmeaParser.counts``) partition every frame, so they add up:
 ``frames = header + garbage + sentences`` and
@@ -11,7 +22,8 @@ Counts (``NmeaParser.counts``) partition every frame, so they add up:
 Flags that overlap the partition: ``empty_fields``, ``demo_mode`` (quality 8 / mode S: no position unless
 ``accept_simulated``), ``few_sats`` (a GGA fix from fewer than 3 satellites, not a position: gpsd's rule),
 ``late`` (a sentence for an epoch already emitted), ``orphan`` (timeless sentences never joined to a timed
-epoch), ``bad_date``, ``fixes``, ``fixes_no_position``, ``blank``, ``bytes``.
+epoch), ``bad_date``, ``held`` (epochs that waited for their date), ``host_dated``, ``fixes``,
+``fixes_no_position``, ``blank``, ``bytes``.
 
 Decoding follows gpsd (``driver_nmea0183.c``) where a receiver is ambiguous, so a replay of gpsd's
 regression logs agrees with gpsd's own decoding. Two decoders share the field code: a fast ``str.split``
@@ -22,38 +34,41 @@ from __future__ import annotations
 
 import datetime as dt
 import logging
-import math
-import operator
 import time
 from collections import Counter
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
-from functools import reduce
 from typing import Any, Literal
 
 import pynmea2
 
+from device import nmea_fields as fld
+from device.nmea_frame import Framer
+
 logger = logging.getLogger(__name__)
 
 KNOTS_TO_MPS = 1852.0 / 3600.0
-MAX_LINE = 512  # NMEA lines are <= 82 characters; past this without a newline the buffer is framed anyway
+HOLD_S = 10.0  # seconds of GNSS time an undated epoch waits for a date before the host clock dates it
+MAX_HELD = 100_000  # epochs held at most (hold_s=None): past this the host clock dates them
 TALKERS = frozenset({"GP", "GN", "GL", "GA", "GB", "BD", "GQ", "GI", "QZ"})
 FIX_TYPES = frozenset({"GGA", "RMC", "VTG", "GST", "GSA", "ZDA", "GLL", "GNS"})
 PARTITION = ("parsed", "checksum", "truncated", "proprietary", "unknown", "malformed")
 COUNT_KINDS = (
     "bytes", "frames", "blank", "header", "garbage", "sentences", *PARTITION,
-    "empty_fields", "demo_mode", "few_sats", "late", "orphan", "bad_date", "fixes", "fixes_no_position",
+    "empty_fields", "demo_mode", "few_sats", "late", "orphan", "bad_date", "held", "host_dated", "fixes",
+    "fixes_no_position",
 )  # fmt: skip
 _DAY_US = 86_400_000_000
 _MODE_QUALITY = {"A": 1, "D": 2, "P": 2, "R": 4, "F": 5, "E": 6, "M": 7, "S": 8}
+
 
 # -- the record --------------------------------------------------------------------------------------------
 @dataclass(frozen=True, slots=True)
 class Fix:
     """One epoch: GNSS UTC time plus the host's monotonic and wall-clock receive times."""
 
-    utc: str  # "2026-05-04T10:11:12.300Z" when the date is known, else "10:11:12.300"
-    time: dt.datetime | None  # aware UTC when the date is known
+    utc: str  # "2026-05-04T10:11:12.300Z", always with its date
+    time: dt.datetime  # aware UTC
     lat: float | None
     lon: float | None
     alt: float | None  # metres above mean sea level (GGA)
@@ -69,6 +84,7 @@ class Fix:
     recv_wall: str  # ISO 8601 UTC wall clock at the same moment
     sentences: int = 0  # sentences merged into this epoch
     tod_us: int = 0  # UTC time of day, microseconds
+    date_source: str = "gnss"  # where the date came from: "gnss" (RMC/ZDA) or "host" (the host clock)
 
     @property
     def has_position(self) -> bool:
@@ -89,80 +105,8 @@ class Fix:
             "sigma_lat_m": self.sigma_lat_m,
             "sigma_lon_m": self.sigma_lon_m,
             "sigma_alt_m": self.sigma_alt_m,
+            "date_source": self.date_source,
         }
-
-
-# -- field decoding (shared by both engines) --------------------------------------------------------------
-def _f(s: str) -> float | None:
-    if not s:
-        return None
-    v = float(s)
-    return v if math.isfinite(v) else None
-
-
-def _i(s: str) -> int | None:
-    return int(s) if s else None
-
-
-def _tod(s: str) -> int | None:
-    """``hhmmss[.sss]`` -> microseconds of the day; None when empty or malformed (gpsd's checks)."""
-    if len(s) < 6 or not s[:6].isdigit():
-        return None
-    h, m, sec = int(s[0:2]), int(s[2:4]), int(s[4:6])
-    if h > 23 or m > 59 or sec > 60:
-        return None
-    us = 0
-    if len(s) > 6:
-        frac = s[7:]
-        if s[6] != "." or (frac and not frac.isdigit()):
-            return None
-        if frac:
-            us = int(frac[:6].ljust(6, "0"))
-    return ((h * 60 + m) * 60 + sec) * 1_000_000 + us
-
-
-def _coord(value: str, hemi: str, limit: float, positive: str, negative: str) -> float | None:
-    """``(d)ddmm.mmmm`` + hemisphere -> signed degrees (gpsd: integer minutes first, then the fraction)."""
-    if not value or not hemi:
-        return None
-    dot = value.find(".")
-    if dot < 1 or not value[:dot].isdigit() or (dot + 1 < len(value) and not value[dot + 1 :].isdigit()):
-        return None
-    whole = int(value[:dot])
-    deg, minutes = divmod(whole, 100)
-    if minutes >= 60:
-        return None
-    out = (deg * 60 + minutes + float("0" + value[dot:])) / 60.0
-    if out > limit:
-        return None
-    if hemi == positive:
-        return out
-    if hemi == negative:
-        return -out
-    return None
-
-
-def _lat(value: str, hemi: str) -> float | None:
-    return _coord(value, hemi, 90.0, "N", "S")
-
-
-def _lon(value: str, hemi: str) -> float | None:
-    return _coord(value, hemi, 180.0, "E", "W")
-
-
-def _ddmmyy(s: str) -> dt.date | None:
-    if len(s) != 6 or not s.isdigit():
-        return None
-    yy = int(s[4:6])
-    year = 2000 + yy if yy < 80 else 1900 + yy  # gpsd wraps 2080+ to the 1900s
-    try:
-        return dt.date(year, int(s[2:4]), int(s[0:2]))
-    except ValueError:
-        return None
-
-
-def _get(data: Sequence[str], i: int) -> str:
-    return data[i] if i < len(data) else ""
 
 
 # -- the epoch being assembled ----------------------------------------------------------------------------
@@ -226,16 +170,23 @@ class NmeaParser:
     (an unterminated last line) and closes the open epoch. Never raises on any input.
     """
 
-    def __init__(self, *, engine: Engine = "fast", accept_simulated: bool = False) -> None:
+    def __init__(
+        self, *, engine: Engine = "fast", accept_simulated: bool = False, hold_s: float | None = HOLD_S
+    ) -> None:
         if engine not in ("fast", "pynmea2"):
             raise ValueError(f"unknown NMEA engine {engine!r}")
+        if hold_s is not None and not hold_s >= 0:
+            raise ValueError(f"hold_s must be >= 0 or None, got {hold_s!r}")
         self.engine = engine
         self.accept_simulated = accept_simulated  # demo-mode positions are not fixes unless asked for
+        self.hold_s = hold_s
         self.counts: Counter[str] = Counter({kind: 0 for kind in COUNT_KINDS})
-        self._buf = b""
+        self._framer = Framer(self.counts, self._sentence)
         self._epoch: _Epoch | None = None
         self._pending: _Epoch | None = None  # timeless sentences waiting for a timed one
-        self._date: dt.date | None = None
+        self._held: list[_Epoch] = []  # closed epochs waiting for a date, in receive order
+        self._date: dt.date | None = None  # the date of the last dated epoch
+        self._date_source = "gnss"
         self._last_tod: int | None = None
         self._emitted_tod: int | None = None
         self._out: list[Fix] = []
@@ -257,35 +208,28 @@ class NmeaParser:
         return self._epoch is not None
 
     # -- input ----------------------------------------------------------------------------------------
-    def feed(self, data: bytes | str, recv_mono: float | None = None, recv_wall: str | None = None) -> list[Fix]:
-        """Frame and decode ``data``; return the fixes of the epochs it completed."""
+    def feed(
+        self, data: bytes | str, recv_mono: float | None = None, recv_wall: str | None = None
+    ) -> list[Fix]:
+        """Frame and decode ``data``; return the fixes of the epochs it completed and could date."""
         if isinstance(data, str):
             data = data.encode("latin-1", "replace")
         self._now_mono = time.monotonic() if recv_mono is None else recv_mono
         self._now_wall = wall_now() if recv_wall is None else recv_wall
         self.counts["bytes"] += len(data)
-        buf = self._buf + data if self._buf else data
-        lines = buf.split(b"\n")
-        rest = lines.pop()
-        for line in lines:
-            self._frame_long(line)
-        if len(rest) > MAX_LINE:  # no newline in sight: frame it in MAX_LINE pieces, as a long line is
-            cut = len(rest) - (len(rest) - 1) % MAX_LINE - 1
-            self._frame_long(rest[:cut])
-            rest = rest[cut:]
-        self._buf = rest
+        self._framer.feed(data)
         out, self._out = self._out, []
         return out
 
     def flush(self) -> list[Fix]:
-        """Frame the unterminated rest and emit the open epoch (end of a file, loss of the port)."""
-        if self._buf:
-            rest, self._buf = self._buf, b""
-            self._frame_long(rest)
+        """Frame the unterminated rest, emit the open epoch and any still waiting for a date (dated from
+        the host clock: see the module doc) -- the end of a file, the loss of the port."""
+        self._framer.flush()
         self._close_epoch()
         if self._pending is not None:
             self.counts["orphan"] += self._pending.sentences
             self._pending = None
+        self._date_held_from_host()
         out, self._out = self._out, []
         return out
 
@@ -295,62 +239,10 @@ class NmeaParser:
         out, self._out = self._out, []
         return out
 
-    # -- framing --------------------------------------------------------------------------------------
-    def _frame_long(self, line: bytes) -> None:
-        """Frame a line; one longer than MAX_LINE in MAX_LINE pieces (the same cut however it arrived)."""
-        if len(line) <= MAX_LINE:
-            self._frame_line(line)
-            return
-        for i in range(0, len(line), MAX_LINE):
-            self._frame_line(line[i : i + MAX_LINE])
-
-    def _frame_line(self, line: bytes) -> None:
-        line = line.strip()
-        if not line:
-            self.counts["blank"] += 1
-            return
+    # -- sentences in ---------------------------------------------------------------------------------
+    def _sentence(self, text: str) -> None:
+        """``text``: a checksum-valid sentence without ``$`` and ``*hh`` (from the framer): decode it."""
         counts = self.counts
-        if line[0] == 0x23:  # '#': a header or comment line of a recorded log
-            counts["frames"] += 1
-            counts["header"] += 1
-            return
-        start = line.find(b"$")
-        if start != 0:
-            counts["frames"] += 1
-            if start < 0:
-                if line[0] == 0x21:  # '!': an encapsulated sentence (AIS): well-formed, not ours
-                    counts["sentences"] += 1
-                    counts["unknown"] += 1
-                else:
-                    counts["garbage"] += 1
-                return
-            counts["garbage"] += 1  # binary noise or junk before the '$'
-        for chunk in line[start + 1 :].split(b"$"):
-            counts["frames"] += 1
-            counts["sentences"] += 1
-            self._sentence(chunk)
-
-    def _sentence(self, chunk: bytes) -> None:
-        """``chunk`` is a sentence without its ``$``: classify it, then decode it."""
-        counts = self.counts
-        chunk = chunk.rstrip()
-        star = chunk.rfind(b"*")
-        if star < 0 or len(chunk) - star - 1 < 2:
-            counts["truncated"] += 1
-            return
-        body, cs = chunk[:star], chunk[star + 1 :]
-        try:
-            expected = int(cs, 16) if len(cs) == 2 else -1
-        except ValueError:
-            expected = -1
-        if expected != reduce(operator.xor, body, 0):
-            counts["checksum"] += 1
-            return
-        try:
-            text = body.decode("ascii")
-        except UnicodeDecodeError:
-            counts["malformed"] += 1
-            return
         if self.engine == "fast":
             parts = text.split(",")
             address = parts[0]
@@ -426,37 +318,62 @@ class NmeaParser:
         if epoch is None or epoch.tod is None:
             return
         tod = epoch.tod
-        date = epoch.date
+        self._emitted_tod = tod
+        date, source = epoch.date, "gnss"
         if date is None and self._date is not None:
-            date = self._date
+            date, source = self._date, self._date_source
             if self._last_tod is not None and tod < self._last_tod - _DAY_US // 2:
                 date += dt.timedelta(days=1)  # midnight passed since the last dated epoch
-        if date is not None:
-            self._date = date
-        self._last_tod = tod
-        self._emitted_tod = tod
-        self._out.append(self._fix(epoch, date))
+        if date is None:
+            self._hold(epoch)
+            return
+        if self._held:
+            self._date_held(date, tod, source)
+        self._date, self._date_source, self._last_tod = date, source, tod
+        self._out.append(self._fix(epoch, date, source))
 
-    def _fix(self, e: _Epoch, date: dt.date | None) -> Fix:
+    def _hold(self, epoch: _Epoch) -> None:
+        """Keep an epoch that no date reached yet; past ``hold_s`` of GNSS time the host clock dates them."""
+        self._held.append(epoch)
+        self.counts["held"] += 1
+        first = self._held[0].tod or 0
+        waited_us = ((epoch.tod or 0) - first) % _DAY_US
+        if len(self._held) >= MAX_HELD or (self.hold_s is not None and waited_us >= self.hold_s * 1e6):
+            self._date_held_from_host()
+
+    def _date_held(self, date: dt.date, tod: int, source: str) -> None:
+        """Date the held epochs from the first dated one after them: each the date that puts it nearest
+        to (normally just before) that epoch, so a hold across midnight takes the day before."""
+        anchor = _at(date, tod)
+        for e in self._held:
+            self._out.append(self._fix(e, _nearest_day(e.tod or 0, anchor), source))
+        self._held = []
+
+    def _date_held_from_host(self) -> None:
+        """No date from the receiver: date the held epochs from the host clock when each was received."""
+        if not self._held:
+            return
+        last = self._held[-1]
+        host = _parse_wall(last.recv_wall) or dt.datetime.now(dt.UTC)
+        tod = last.tod or 0
+        date = _nearest_day(tod, host)
+        self.counts["host_dated"] += len(self._held)
+        self._date_held(date, tod, "host")
+        self._date, self._date_source, self._last_tod = date, "host", tod
+
+    def _fix(self, e: _Epoch, date: dt.date, source: str) -> Fix:
         tod = e.tod or 0
         ms = min((tod + 500) // 1000, 86_399_999)
         hh, rem = divmod(ms, 3_600_000)
         mm, rem = divmod(rem, 60_000)
         ss, ms3 = divmod(rem, 1000)
-        clock = f"{hh:02d}:{mm:02d}:{ss:02d}.{ms3:03d}"
-        when = None
-        if date is not None:
-            utc = f"{date.isoformat()}T{clock}Z"
-            when = dt.datetime(date.year, date.month, date.day, tzinfo=dt.UTC) + dt.timedelta(microseconds=tod)
-        else:
-            utc = clock
         has_pos = e.pos_rank > 0
         self.counts["fixes"] += 1
         if not has_pos:
             self.counts["fixes_no_position"] += 1
         return Fix(
-            utc=utc,
-            time=when,
+            utc=f"{date.isoformat()}T{hh:02d}:{mm:02d}:{ss:02d}.{ms3:03d}Z",
+            time=_at(date, tod),
             lat=e.lat if has_pos else None,
             lon=e.lon if has_pos else None,
             alt=e.alt if has_pos else None,
@@ -472,11 +389,12 @@ class NmeaParser:
             recv_wall=e.recv_wall,
             sentences=e.sentences,
             tod_us=tod,
+            date_source=source,
         )
 
     # -- sentences ------------------------------------------------------------------------------------
     def _timed(self, field: str) -> _Epoch | None:
-        tod = _tod(field)
+        tod = fld.time_of_day(field)
         if tod is None and field:
             raise ValueError(f"bad time {field!r}")
         if tod is None:
@@ -486,9 +404,9 @@ class NmeaParser:
     def _gga(self, talker: str, d: Sequence[str]) -> None:
         if len(d) < 9:
             raise ValueError("short GGA")
-        quality = _i(d[5])
-        lat, lon = _lat(d[1], d[2]), _lon(d[3], d[4])
-        sats, hdop, alt = _i(d[6]), _f(d[7]), _f(d[8])
+        quality = fld.integer(d[5])
+        lat, lon = fld.lat(d[1], d[2]), fld.lon(d[3], d[4])
+        sats, hdop, alt = fld.integer(d[6]), fld.num(d[7]), fld.num(d[8])
         epoch = self._timed(d[0])
         if epoch is None:
             return
@@ -519,10 +437,10 @@ class NmeaParser:
         if len(d) < 9:
             raise ValueError("short RMC")
         status = d[1]
-        lat, lon = _lat(d[2], d[3]), _lon(d[4], d[5])
-        speed, course = _f(d[6]), _f(d[7])
-        date = _ddmmyy(d[8])
-        mode = _get(d, 11)[:1]
+        lat, lon = fld.lat(d[2], d[3]), fld.lon(d[4], d[5])
+        speed, course = fld.num(d[6]), fld.num(d[7])
+        date = fld.ddmmyy(d[8])
+        mode = fld.get(d, 11)[:1]
         epoch = self._timed(d[0])
         if epoch is None:
             return
@@ -550,9 +468,9 @@ class NmeaParser:
         if len(d) < 4:
             raise ValueError("short VTG")
         if len(d) >= 8 and d[1] == "T":  # NMEA 2.3+: value, unit pairs
-            course, knots, kmh, mode = _f(d[0]), _f(d[4]), _f(d[6]), _get(d, 8)[:1]
+            course, knots, kmh, mode = fld.num(d[0]), fld.num(d[4]), fld.num(d[6]), fld.get(d, 8)[:1]
         else:  # NMEA 2.0: course true, course magnetic, knots, km/h
-            course, knots, kmh, mode = _f(d[0]), _f(d[2]), _f(d[3]), ""
+            course, knots, kmh, mode = fld.num(d[0]), fld.num(d[2]), fld.num(d[3]), ""
         epoch = self._epoch_for(None)
         if epoch is None or mode in ("N", "E"):
             return
@@ -566,7 +484,7 @@ class NmeaParser:
     def _gst(self, talker: str, d: Sequence[str]) -> None:
         if len(d) < 8:
             raise ValueError("short GST")
-        sig = _f(d[5]), _f(d[6]), _f(d[7])
+        sig = fld.num(d[5]), fld.num(d[6]), fld.num(d[7])
         epoch = self._timed(d[0])
         if epoch is None:
             return
@@ -577,7 +495,7 @@ class NmeaParser:
             raise ValueError("short GSA")
         dops = d[14:17] if len(d) == 18 else d[-3:]  # NMEA 4.10 adds a system id after VDOP
         prns = d[2 : len(d) - (4 if len(d) == 18 else 3)]
-        hdop = _f(dops[1])
+        hdop = fld.num(dops[1])
         used = sum(1 for p in prns if p)
         epoch = self._epoch_for(None)
         if epoch is None:
@@ -603,8 +521,8 @@ class NmeaParser:
     def _gll(self, talker: str, d: Sequence[str]) -> None:
         if len(d) < 6:
             raise ValueError("short GLL")
-        lat, lon = _lat(d[0], d[1]), _lon(d[2], d[3])
-        status, mode = d[5], _get(d, 6)[:1]
+        lat, lon = fld.lat(d[0], d[1]), fld.lon(d[2], d[3])
+        status, mode = d[5], fld.get(d, 6)[:1]
         epoch = self._timed(d[4])
         if epoch is None or status != "A" or mode == "N" or lat is None or lon is None:
             return
@@ -616,8 +534,8 @@ class NmeaParser:
     def _gns(self, talker: str, d: Sequence[str]) -> None:
         if len(d) < 9:
             raise ValueError("short GNS")
-        lat, lon = _lat(d[1], d[2]), _lon(d[3], d[4])
-        modes, sats, alt = d[5], _i(d[6]), _f(d[8])
+        lat, lon = fld.lat(d[1], d[2]), fld.lon(d[3], d[4])
+        modes, sats, alt = d[5], fld.integer(d[6]), fld.num(d[8])
         epoch = self._timed(d[0])
         if epoch is None or lat is None or lon is None:
             return
@@ -640,6 +558,25 @@ def parse_lines(
         fixes += parser.feed(chunk, recv_mono=0.0, recv_wall="")
     fixes += parser.flush()
     return fixes, dict(parser.counts)
+
+
+def _at(date: dt.date, tod_us: int) -> dt.datetime:
+    return dt.datetime(date.year, date.month, date.day, tzinfo=dt.UTC) + dt.timedelta(microseconds=tod_us)
+
+
+def _nearest_day(tod_us: int, near: dt.datetime) -> dt.date:
+    """The date that puts the time of day ``tod_us`` nearest to ``near`` (the day before, of, or after)."""
+    days = (near.date() + dt.timedelta(days=k) for k in (-1, 0, 1))
+    return min(days, key=lambda d: abs(_at(d, tod_us) - near))
+
+
+def _parse_wall(text: str) -> dt.datetime | None:
+    """A ``recv_wall`` stamp back to a datetime; None when it is not one (a replay passes "")."""
+    try:
+        when = dt.datetime.fromisoformat(text)
+    except ValueError:
+        return None
+    return when if when.tzinfo is not None else None
 
 
 def wall_now() -> str:

@@ -3,7 +3,9 @@
 Writes go through the process's one :class:`~logbook.db.Logbook` writer, rows built as tuples and inserted
 with ``executemany`` (the ingest path must keep up with 400 receivers' worth of sentences). The logbook
 room imports nothing of ours: fixes and gaps are taken by shape (:class:`FixLike`, :class:`GapLike`),
-which ``device.gnss.Fix`` and ``device.gnss.Gap`` have.
+which ``device.gnss.Fix`` and ``device.gnss.Gap`` have. Every fix row has a full UTC date-time (``utc``)
+and where its date came from (``date_source``: ``gnss`` or ``host``): the driver dates every epoch before
+it hands it over (see ``device.nmea``).
 """
 
 from __future__ import annotations
@@ -24,7 +26,7 @@ logger = logging.getLogger(__name__)
 
 FIX_COLUMNS = (
     "utc", "lat", "lon", "alt", "quality", "sats", "hdop", "speed_mps", "course_deg",
-    "sigma_lat_m", "sigma_lon_m", "sigma_alt_m", "recv_mono", "recv_wall", "sentences",
+    "sigma_lat_m", "sigma_lon_m", "sigma_alt_m", "recv_mono", "recv_wall", "sentences", "date_source",
 )  # fmt: skip
 _INSERT_FIX = (
     f"INSERT INTO gnss_fixes (session, acquisition_id, {', '.join(FIX_COLUMNS)}) "
@@ -69,6 +71,8 @@ class FixLike(Protocol):
     def recv_wall(self) -> str: ...
     @property
     def sentences(self) -> int: ...
+    @property
+    def date_source(self) -> str: ...
 
 
 class GapLike(Protocol):
@@ -151,7 +155,7 @@ class FixLogger:
         return (
             self.session, self.acquisition_id, f.utc, f.lat, f.lon, f.alt, f.quality, f.sats, f.hdop,
             f.speed_mps, f.course_deg, f.sigma_lat_m, f.sigma_lon_m, f.sigma_alt_m, f.recv_mono,
-            f.recv_wall, f.sentences,
+            f.recv_wall, f.sentences, f.date_source,
         )  # fmt: skip
 
     def _submit_locked(self) -> Future[int] | None:

@@ -9,6 +9,7 @@ reports); the garbled logs pass with their bad lines counted.
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 from typing import Any
 
@@ -22,8 +23,9 @@ from vinemap.cli import main
 TOL = 1e-7 + 1e-12  # "equal to 1e-7 degrees"; the 1e-12 absorbs the decimal printing of gpsd's 9 digits
 KEYS = {
     "utc", "lat", "lon", "alt", "quality", "sats", "hdop", "speed_mps", "course_deg",
-    "sigma_lat_m", "sigma_lon_m", "sigma_alt_m",
+    "sigma_lat_m", "sigma_lon_m", "sigma_alt_m", "date_source",
 }  # fmt: skip
+ISO_UTC = re.compile(r"\d{4}-\d\d-\d\dT\d\d:\d\d:\d\d\.\d{3}Z")
 LOGS = sorted(p.name for p in (FIXTURES / "gpsd").glob("*.log")) if (FIXTURES / "gpsd").is_dir() else ["absent"]
 
 
@@ -62,6 +64,7 @@ def test_replay_matches_gpsd(fixtures: Path, name: str) -> None:
 
     for fix in ours:
         assert set(fix) == KEYS
+        assert ISO_UTC.fullmatch(fix["utc"]) and fix["date_source"] == "gnss", f"{name}: {fix}"
         if fix["lat"] is None:
             assert fix["lon"] is None and fix["alt"] is None
             continue
@@ -108,7 +111,9 @@ def test_pynmea2_malformed_examples(fixtures: Path) -> None:
     assert counts["garbage"] == 1  # "foobar"
     assert counts["unknown"] >= 2  # RTE, MWV from an "II" talker
     assert counts["sentences"] == sum(counts[k] for k in PARTITION)
-    assert [f["utc"] for f in ours] == ["18:43:53.070"]
+    # no date anywhere in that log: its one epoch is dated from the host clock, and says so
+    assert len(ours) == 1 and ours[0]["utc"].endswith("T18:43:53.070Z") and ISO_UTC.fullmatch(ours[0]["utc"])
+    assert ours[0]["date_source"] == "host" and counts["host_dated"] == 1
     assert abs(ours[0]["lat"] - -(19 + 29.045 / 60)) < 1e-12 and abs(ours[0]["lon"] - (24 + 10.506 / 60)) < 1e-12
 
 

@@ -127,10 +127,15 @@ def _status(rx: Any) -> None:
 @click.option("--engine", type=click.Choice(["fast", "pynmea2"]), default="fast", show_default=True,
               help="Sentence decoder (both give the same fixes).")  # fmt: skip
 def replay(file: Path, db_path: Path | None, jsonl: bool, accept_simulated: bool, engine: str) -> None:
-    """Run a recorded NMEA log through the driver's parser; the last line is {"summary": {counts}}."""
+    """Run a recorded NMEA log through the driver's parser; the last line is {"summary": {counts}}.
+
+    Epochs before the log's first date (GGA/GLL before the first RMC or ZDA) are held until it comes and
+    dated then; in a log with no date at all they are dated from this computer's clock ("date_source":
+    "host")."""
     from device.gnss import NmeaParser
 
-    parser = NmeaParser(engine=engine, accept_simulated=accept_simulated)  # type: ignore[arg-type]
+    # a recorded log: hold undated epochs to its end if need be (no one waits for them)
+    parser = NmeaParser(engine=engine, accept_simulated=accept_simulated, hold_s=None)  # type: ignore[arg-type]
     book = fixlog = None
     if db_path is not None:
         from logbook.db import Logbook
