@@ -4,10 +4,12 @@ A u-blox receiver sends binary UBX messages and NMEA sentences on one port, ofte
 between them: ``...\\x07\\xb9$GNGGA,155542.25,...*57``. As gpsd's lexer does, :class:`Framer` starts a
 sentence at every ``$`` whatever came before it (and at a ``!`` that opens a line: an encapsulated AIS
 sentence, well-formed but not ours), and a sentence runs over printable ASCII up to CR or LF. A byte
-outside printable ASCII ends it too: judged as a sentence when it has its ``*`` or at least its address
-(a sentence glued *before* binary bytes still parses when its checksum holds; a cut one is ``truncated``),
-else it was a ``$`` byte inside a binary message and belongs to the junk around it. A ``#`` opening a line is a header or comment of a recorded log, up to the
-end of the line (gpsd's regression logs). Everything else is garbage: one frame per run of junk between
+outside printable ASCII ends it too. Whatever ended it, it is judged as a sentence when it has its ``*``
+or at least its address (a sentence glued *before* binary bytes still parses when its checksum holds; a
+cut one is ``truncated``), else it was a ``$`` byte inside a binary message and belongs to the junk
+around it. A ``#`` opening a line is a header or comment of a recorded log, up to the
+end of the line (gpsd's regression logs); after a newline byte inside junk, ``#`` and ``!`` open nothing
+(binary payloads hold such bytes, and a comment would swallow the sentence glued after them). Everything else is garbage: one frame per run of junk between
 sentences and line ends, however long.
 
 Each decision depends on the bytes alone, never on how they were cut into reads: the same stream fed in
@@ -44,6 +46,7 @@ class Framer:
         self.on_sentence = on_sentence
         self._state = _GROUND
         self._bol = True  # at the beginning of a line: nothing but whitespace on it yet
+        self._after_junk = False  # the line began after a newline inside junk (a binary message)
         self._buf = bytearray()  # the open sentence, after its '$'
         self._bang = False  # the open sentence began with '!'
         self._from_junk = False  # the open sentence began inside a run of junk
@@ -62,14 +65,14 @@ class Framer:
                 if data[i - 1] == 0x24:
                     self._open_sentence(bang=False)
                 else:
-                    self._state, self._bol = _GROUND, True
+                    self._state, self._bol, self._after_junk = _GROUND, True, True
             elif state == _HEADER:
                 m = _HEADER_END.search(data, i)
                 if m is None:
                     return
                 i = m.start()
                 if data[i] == 0x0A:
-                    self._state, self._bol = _GROUND, True
+                    self._state, self._bol, self._after_junk = _GROUND, True, False
                     i += 1
                 else:  # binary in a comment: it was junk from here on
                     self._junk()
@@ -92,13 +95,14 @@ class Framer:
         if c == 0x0A:  # newline
             if self._bol:
                 self.counts["blank"] += 1
-            self._bol = True
+            self._bol, self._after_junk = True, False
             return i + 1
+        line_start = self._bol and not self._after_junk  # a 0x0A in a binary message starts no line
         if c == 0x24:  # '$'
             self._open_sentence(bang=False)
-        elif self._bol and c == 0x21:  # '!'
+        elif line_start and c == 0x21:  # '!'
             self._open_sentence(bang=True)
-        elif self._bol and c == 0x23:  # '#'
+        elif line_start and c == 0x23:  # '#'
             self.counts["frames"] += 1
             self.counts["header"] += 1
             self._state, self._bol = _HEADER, False
@@ -114,7 +118,7 @@ class Framer:
         if end - i > room:  # too long for a sentence: judge what we have, junk up to the next '$'
             self._buf += data[i : i + room]
             self._end_sentence(ended_by_binary=False)
-            self._junk()
+            self._junk(continued=self._state == _JUNK)
             return i + room
         self._buf += data[i:end]
         if m is None:
@@ -127,7 +131,7 @@ class Framer:
             self._end_sentence(ended_by_binary=False)
             self._state = _GROUND
             if c == 0x0A:
-                self._bol = True
+                self._bol, self._after_junk = True, False
         else:
             self._end_sentence(ended_by_binary=True)
         return end + 1
@@ -152,10 +156,10 @@ class Framer:
         self._buf.clear()
         self._state = _GROUND
         counts = self.counts
+        if not self._bang and b"*" not in body and not _ADDRESS.match(body):  # a '$' byte of binary
+            self._junk(continued=self._from_junk)
+            return
         if ended_by_binary:
-            if not self._bang and b"*" not in body and not _ADDRESS.match(body):  # a '$' byte of binary
-                self._junk(continued=self._from_junk)
-                return
             self._junk()  # the binary bytes after a sentence: a run of junk of their own
         counts["frames"] += 1
         counts["sentences"] += 1

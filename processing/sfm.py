@@ -23,6 +23,7 @@ import logging
 import shutil
 import time
 from collections import deque
+from concurrent.futures import Future
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -32,6 +33,7 @@ import numpy as np
 from processing.calibration import Calibration, read_calibration
 from processing.context import MissingInput, StageContext, StageError
 from processing.geo import GeoFile, LocalFrame, read_captures, read_geo, transform, working_crs
+from processing.procpool import ProcessPool
 from processing.threads import limit_blas
 
 logger = logging.getLogger(__name__)
@@ -219,114 +221,17 @@ class Extractors:
     """Feature extraction in ``workers`` worker processes (0: in this one); futures resolve in order.
 
     pycolmap's extractor keeps the GIL for its whole run, so threads would not overlap it with the
-    matching; worker processes do. They are plain ``python -c`` children fed over pipes (not
-    multiprocessing, whose spawn re-imports the caller's main script), so any caller can use them."""
+    matching; worker processes (:class:`processing.procpool.ProcessPool`) do."""
 
     def __init__(self, options: SfmOptions, workers: int = 1):
         self.options = options
-        self._workers: list[_Worker] = [_Worker() for _ in range(max(0, workers))]
-        self._next = 0
+        self._pool = ProcessPool(workers, error=SfmError)
 
-    def submit(self, path: Path) -> Any:
-        from concurrent.futures import Future
-
-        if self._workers:
-            w = self._workers[self._next % len(self._workers)]
-            self._next += 1
-            return w.submit(Path(path), self.options)
-        fut: Future[Features] = Future()
-        try:
-            fut.set_result(extract(Path(path), self.options))
-        except Exception as err:  # noqa: BLE001 - delivered through the future
-            fut.set_exception(err)
-        return fut
+    def submit(self, path: Path) -> Future[Features]:
+        return self._pool.submit(extract, Path(path), self.options)
 
     def close(self) -> None:
-        for w in self._workers:
-            w.close()
-        self._workers = []
-
-
-class _Worker:
-    """One extraction child process: pickled (path, options) in, pickled Features (or an error) out."""
-
-    def __init__(self) -> None:
-        import collections
-        import os
-        import subprocess
-        import sys
-        import threading
-
-        root = str(Path(__file__).resolve().parents[1])
-        env = dict(os.environ, PYTHONPATH=os.pathsep.join([root, os.environ.get("PYTHONPATH", "")]).rstrip(os.pathsep),
-                   OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1")
-        self._proc = subprocess.Popen([sys.executable, "-c", "from processing.sfm import _serve; _serve()"],
-                                      stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env)
-        self._pending: collections.deque[Any] = collections.deque()
-        self._lock = threading.Lock()
-        self._reader = threading.Thread(target=self._read, name="sift-reader", daemon=True)
-        self._reader.start()
-
-    def submit(self, path: Path, options: SfmOptions) -> Any:
-        import pickle
-        from concurrent.futures import Future
-
-        fut: Future[Features] = Future()
-        data = pickle.dumps((str(path), options))
-        with self._lock:
-            self._pending.append(fut)
-            assert self._proc.stdin is not None
-            self._proc.stdin.write(len(data).to_bytes(8, "little") + data)
-            self._proc.stdin.flush()
-        return fut
-
-    def _read(self) -> None:
-        import pickle
-
-        out = self._proc.stdout
-        assert out is not None
-        while True:
-            head = out.read(8)
-            if len(head) < 8:
-                break
-            ok, value = pickle.loads(out.read(int.from_bytes(head, "little")))
-            with self._lock:
-                fut = self._pending.popleft()
-            if ok:
-                fut.set_result(value)
-            else:
-                fut.set_exception(SfmError(value))
-        with self._lock:  # the child died: fail what it still owed
-            while self._pending:
-                self._pending.popleft().set_exception(SfmError("feature extraction worker exited"))
-
-    def close(self) -> None:
-        if self._proc.poll() is None and self._proc.stdin is not None:
-            self._proc.stdin.close()
-        self._proc.wait(timeout=30)
-        self._reader.join(timeout=5)
-
-
-def _serve() -> None:
-    """Body of an extraction child process (see :class:`_Worker`)."""
-    import pickle
-    import sys
-
-    inp, out = sys.stdin.buffer, sys.stdout.buffer
-    sys.stdout = sys.stderr  # nothing else may write into the reply pipe
-    while True:
-        head = inp.read(8)
-        if len(head) < 8:
-            return
-        path, options = pickle.loads(inp.read(int.from_bytes(head, "little")))
-        reply: tuple[bool, Any]
-        try:
-            reply = (True, extract(Path(path), options))
-        except Exception as err:  # noqa: BLE001 - reported to the parent
-            reply = (False, f"{Path(path).name}: {err}")
-        data = pickle.dumps(reply)
-        out.write(len(data).to_bytes(8, "little") + data)
-        out.flush()
+        self._pool.close()
 
 
 @dataclass
@@ -535,7 +440,11 @@ def map_database(db_path: Path, images_dir: Path, out_dir: Path, *, fixed_camera
 
     pycolmap.set_random_seed(options.seed)
     ip = pycolmap.IncrementalPipelineOptions()
-    ip.num_threads = options.threads
+    # one thread: Ceres sums a multi-threaded bundle adjustment in a different order each run (measured
+    # 1e-14 differences on the castle once it is forced on), and the incremental mapper's thresholds turn
+    # such differences into other registrations and points now and then: the same input must give the
+    # same model. COLMAP goes multi-threaded only past 50,000 residuals, so small rows lose nothing.
+    ip.num_threads = 1
     ip.random_seed = options.seed
     ip.multiple_models = True
     ip.min_model_size = 3
