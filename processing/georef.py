@@ -249,7 +249,13 @@ class Travel:
 
 def fit_levelled(obs: list[Observation], up_model: np.ndarray, *, level_sigma_deg: float = 2.0, travel: Travel | None = None) -> tuple[Similarity, dict[str, Any]]:
     """Robust similarity with a levelled attitude: see the module doc. ``travel`` adds the scale that the
-    travelled distance gives (the horizontal length of the camera path must match it)."""
+    travelled distance gives (the horizontal length of the camera path must match it).
+
+    The two tilts are held to the levelling by a prior of ``level_sigma_deg``, except in the directions
+    where the positions themselves pin the tilt better than that (a curved track, a headland, several
+    rows, GCPs that span an area; the along-row tilt of RTK heights): there the positions set it, so a
+    levelling that is degrees off does not bend the fit. A straight row cannot see its roll: the
+    levelling keeps it."""
     from scipy.optimize import least_squares
 
     if len(obs) < 2:
@@ -258,60 +264,51 @@ def fit_levelled(obs: list[Observation], up_model: np.ndarray, *, level_sigma_de
     M = np.array([o.model for o in obs]) @ Rl.T  # levelled model coordinates
     W = np.array([o.world for o in obs])
     sig = np.array([[o.sigma_h, o.sigma_h, o.sigma_v] for o in obs])
-    # initial 4-DoF by weighted 2D Procrustes with scale
-    w = 1.0 / sig[:, 0] ** 2
-    mc = (w[:, None] * M[:, :2]).sum(0) / w.sum()
-    wc = (w[:, None] * W[:, :2]).sum(0) / w.sum()
-    a, b = M[:, :2] - mc, W[:, :2] - wc
-    cross = (w * (a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0])).sum()
-    dot = (w * (a * b).sum(1)).sum()
-    theta0 = math.atan2(cross, dot)
-    spread = (w * (a**2).sum(1)).sum()
-    s0 = math.hypot(cross, dot) / spread if spread > 0 else 1.0
-    if not math.isfinite(s0) or s0 <= 0:
-        s0 = 1.0
-    Rz0 = _rz(theta0)
-    t0 = (W - s0 * M @ Rz0.T).mean(axis=0)
+    s0, theta0 = _initial_4dof(M, W, sig)
     lvl = math.radians(level_sigma_deg)
 
     def unpack(p: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
         return math.exp(p[0]), _rotvec(np.array([p[2], p[3], 0.0])) @ _rz(p[1]), p[4:7]
 
-    steps = np.diff(travel.centres @ Rl.T, axis=0) if travel is not None else None
-    if travel is not None and steps is not None and travel.steps is not None:
-        steps = steps[travel.steps]
+    steps = None if travel is None else np.diff(travel.centres @ Rl.T, axis=0)[travel.steps if travel.steps is not None else slice(None)]
 
     def path_length(s: float, R: np.ndarray) -> float:
         assert steps is not None
         return float(s * np.linalg.norm((steps @ R.T)[:, :2], axis=1).sum())
 
     weights = np.ones(len(M))  # per observation: Huber weights of the position residuals, refreshed below
+    level_rows = np.eye(2) / lvl  # the levelling prior on the tilts, one row per direction it holds
 
     def residuals(p: np.ndarray) -> np.ndarray:
         s, R, t = unpack(p)
         r = ((s * M @ R.T + t) - W) / sig * np.sqrt(weights)[:, None]
-        extra = [p[2] / lvl, p[3] / lvl]
+        extra = list(level_rows @ p[2:4])
         if travel is not None:
             extra.append((path_length(s, R) - travel.distance_m) / travel.sigma_m)
         return np.concatenate([r.ravel(), extra])
 
+    def solve(p0: np.ndarray) -> Any:
+        # robust only where the data may be wrong: iteratively reweighted (Huber at HUBER_K sigmas) on the
+        # positions, the levelling prior and the travelled distance kept quadratic (a robust loss on them
+        # let a bent model tilt 31 degrees away from a good levelling)
+        nonlocal weights
+        for _ in range(4):
+            sol = least_squares(residuals, p0, method="trf", x_scale="jac", max_nfev=200)
+            p0 = sol.x
+            s_, R_, t_ = unpack(sol.x)
+            norm = np.linalg.norm(((s_ * M @ R_.T + t_) - W) / sig, axis=1)
+            weights = np.where(norm <= HUBER_K, 1.0, HUBER_K / np.maximum(norm, 1e-12))
+        return sol
+
     if travel is not None and steps is not None:  # start from the travelled scale: positions may be metres off
         length0 = np.linalg.norm(steps[:, :2], axis=1).sum()
-        if length0 > 0:
-            s0 = travel.distance_m / length0
-            t0 = (W - s0 * M @ Rz0.T).mean(axis=0)
-    p0 = np.array([math.log(s0), theta0, 0.0, 0.0, *t0])
-    # robust only where the data may be wrong: iteratively reweighted (Huber at HUBER_K sigmas) on the
-    # positions, the levelling prior and the travelled distance kept quadratic (a robust loss on them let a
-    # bent model tilt 31 degrees away from a good levelling)
-    sol = None
-    for _ in range(4):
-        sol = least_squares(residuals, p0, method="trf", x_scale="jac", max_nfev=200)
-        p0 = sol.x
-        s_, R_, t_ = unpack(sol.x)
-        norm = np.linalg.norm(((s_ * M @ R_.T + t_) - W) / sig, axis=1)
-        weights = np.where(norm <= HUBER_K, 1.0, HUBER_K / np.maximum(norm, 1e-12))
-    assert sol is not None
+        s0 = travel.distance_m / length0 if length0 > 0 else s0
+    sol = solve(np.array([math.log(s0), theta0, 0.0, 0.0, *(W - s0 * M @ _rz(theta0).T).mean(axis=0)]))
+    tilt_sigma, tilt_dirs = _tilt_sigmas(sol.jac[: 3 * len(M)])
+    held = tilt_sigma >= lvl  # directions the positions pin no better than the levelling
+    if not held.all():
+        level_rows = tilt_dirs[:, held].T / lvl
+        sol = solve(sol.x)
     s, R, t = unpack(sol.x)
     sim = Similarity(s, R @ Rl, t)
     res = sim.apply(np.array([o.model for o in obs])) - W
@@ -319,6 +316,8 @@ def fit_levelled(obs: list[Observation], up_model: np.ndarray, *, level_sigma_de
         "scale": s,
         "yaw_deg": math.degrees(sol.x[1]),
         "tilt_from_level_deg": math.degrees(math.hypot(sol.x[2], sol.x[3])),
+        "tilt_set_by": "levelling" if held.all() else "positions" if not held.any() else "both",
+        "tilt_sigma_from_positions_deg": [round(math.degrees(x), 4) for x in tilt_sigma],
         "residual_h_median_m": float(np.median(np.linalg.norm(res[:, :2], axis=1))),
         "residual_v_median_m": float(np.median(np.abs(res[:, 2]))),
         "observations": {k: sum(1 for o in obs if o.kind == k) for k in ("camera", "gcp")},
@@ -327,6 +326,31 @@ def fit_levelled(obs: list[Observation], up_model: np.ndarray, *, level_sigma_de
         info["travelled_m"] = travel.distance_m
         info["path_m"] = path_length(s, R)
     return sim, info
+
+
+def _initial_4dof(M: np.ndarray, W: np.ndarray, sig: np.ndarray) -> tuple[float, float]:
+    """Scale and yaw of the levelled model onto the positions: weighted 2D Procrustes with scale."""
+    w = 1.0 / sig[:, 0] ** 2
+    mc = (w[:, None] * M[:, :2]).sum(0) / w.sum()
+    wc = (w[:, None] * W[:, :2]).sum(0) / w.sum()
+    a, b = M[:, :2] - mc, W[:, :2] - wc
+    cross = (w * (a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0])).sum()
+    dot = (w * (a * b).sum(1)).sum()
+    spread = (w * (a**2).sum(1)).sum()
+    s0 = math.hypot(cross, dot) / spread if spread > 0 else 1.0
+    return (s0 if math.isfinite(s0) and s0 > 0 else 1.0), math.atan2(cross, dot)
+
+
+def _tilt_sigmas(jac: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """How well the positions alone pin the two tilts: from the whitened Jacobian of the position
+    residuals (parameters: log scale, yaw, 2 tilts, 3 shifts), the tilts' information with the other
+    parameters free (Schur complement); returns its principal directions' sigmas (radians, ascending
+    information order) and the directions (columns, in tilt space)."""
+    H = jac.T @ jac
+    t, o = [2, 3], [0, 1, 4, 5, 6]
+    info = H[np.ix_(t, t)] - H[np.ix_(t, o)] @ np.linalg.pinv(H[np.ix_(o, o)]) @ H[np.ix_(o, t)]
+    lam, vec = np.linalg.eigh(info)
+    return 1.0 / np.sqrt(np.maximum(lam, 1e-300)), vec
 
 
 def _rz(theta: float) -> np.ndarray:
@@ -489,21 +513,8 @@ def run(ctx: StageContext) -> Path:
     shutil.rmtree(out / "model", ignore_errors=True)
     tmp.rename(out / "model")
     names = summary.get("registered_names", []) + summary.get("unregistered_names", [])
-    for n in centres:
-        if n not in names:
-            names.append(n)
-    cams = []
-    for n in names:
-        entry: dict[str, Any] = {"name": n, "registered": n in centres}
-        if n in centres:
-            local = sim.apply(centres[n])[0] if warp is None else warp.apply(sim.apply(centres[n]))[0]
-            entry["center_local"] = local.tolist()
-            if frame is not None and georeferenced:
-                entry["center"] = frame.to_world(local)[0].tolist()
-            if n in priors:
-                entry["prior_local"] = list(priors[n].position)
-                entry["residual_m"] = float(np.linalg.norm(local - np.array(priors[n].position)))
-        cams.append(entry)
+    names += [n for n in centres if n not in names]
+    cams = [_camera_entry(n, centres, sim, warp, frame if georeferenced else None, priors) for n in names]
     doc = {
         "georeferenced": georeferenced,
         "crs": frame.to_json()["crs"] if frame else None,
@@ -522,6 +533,21 @@ def run(ctx: StageContext) -> Path:
     logger.info("georef: %s, fit %s", level_info.get("method"), {k: v for k, v in fit_info.items() if k != "observations"})
     ctx.report(1.0, "georeferenced" if georeferenced else "levelled (no positions)")
     return out
+
+
+def _camera_entry(name: str, centres: dict[str, np.ndarray], sim: Similarity, warp: AlongTrackWarp | None,
+                  frame: LocalFrame | None, priors: dict[str, Prior]) -> dict[str, Any]:
+    """One image of cameras.json: its centre in the local frame (and the geo CRS when georeferenced)."""
+    entry: dict[str, Any] = {"name": name, "registered": name in centres}
+    if name in centres:
+        local = sim.apply(centres[name])[0] if warp is None else warp.apply(sim.apply(centres[name]))[0]
+        entry["center_local"] = local.tolist()
+        if frame is not None:
+            entry["center"] = frame.to_world(local)[0].tolist()
+        if name in priors:
+            entry["prior_local"] = list(priors[name].position)
+            entry["residual_m"] = float(np.linalg.norm(local - np.array(priors[name].position)))
+    return entry
 
 
 def read_georef(ctx_or_dir: StageContext | Path) -> tuple[Any, dict[str, Any]]:

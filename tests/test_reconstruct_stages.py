@@ -47,6 +47,47 @@ def test_levelled_fit_recovers_the_similarity_and_keeps_the_roll() -> None:
     assert info["observations"] == {"camera": 40, "gcp": 0}
 
 
+def _attitude_error_deg(R: np.ndarray, R_true: np.ndarray) -> float:
+    return math.degrees(math.acos(np.clip((np.trace(R @ R_true.T) - 1) / 2, -1, 1)))
+
+
+def _tilted(up: np.ndarray, deg: float, axis: np.ndarray) -> np.ndarray:
+    """``up`` turned by ``deg`` about the horizontal part of ``axis`` (a roll about a track)."""
+    from scipy.spatial.transform import Rotation
+
+    k = axis - (axis @ up) * up
+    return Rotation.from_rotvec(math.radians(deg) * k / np.linalg.norm(k)).apply(up)
+
+
+@pytest.mark.parametrize(("track", "level_sigma_deg"), [("headland turn", 2.0), ("headland turn", 0.5), ("straight row", 2.0)])
+def test_positions_set_the_tilt_where_the_track_is_not_a_line(track: str, level_sigma_deg: float) -> None:
+    """A levelling 5 degrees off (ground plane: held at 2 degrees, camera angles: 0.5), RTK-like positions
+    (2 cm, 3 cm up): on a curved track (a quarter turn of 12 m radius) the positions set both tilts and the
+    attitude comes out right, however firmly the levelling was held; on a straight row they only set the
+    along-row tilt, and the roll stays the levelling's (nothing on a line can see it)."""
+    rng = np.random.default_rng(2)
+    if track == "headland turn":
+        a = np.linspace(0.0, math.pi / 2, 30)
+        world = np.column_stack([12 * np.sin(a), 12 * (1 - np.cos(a)), 0.02 * np.arange(30)]) + [3.0, -2.0, 0.5]
+    else:
+        world = _row_track()
+    R_true = _rot("x", 40.0) @ _rot("z", -70.0)
+    s_true, t_true = 0.37, np.array([4.0, -1.0, 2.0])
+    model = (world - t_true) @ R_true / s_true
+    along = R_true.T @ (world[-1] - world[0])  # the track's direction in the model
+    up_wrong = _tilted(R_true.T @ np.array([0.0, 0.0, 1.0]), 5.0, along)  # off by 5 degrees about the track
+    noisy = world + rng.normal(0, 1, world.shape) * [0.02, 0.02, 0.03]
+    obs = [georef.Observation(m, w, 0.02, 0.03, "camera", str(i)) for i, (m, w) in enumerate(zip(model, noisy, strict=True))]
+    sim, info = georef.fit_levelled(obs, up_wrong, level_sigma_deg=level_sigma_deg)
+    err = _attitude_error_deg(sim.R, R_true)
+    if track == "headland turn":
+        assert info["tilt_set_by"] == "positions" and err < 0.6, (err, info)
+        assert np.median(np.linalg.norm(sim.apply(model) - world, axis=1)) < 0.03
+    else:
+        assert info["tilt_set_by"] == "both", info
+        assert 4.0 < err < 6.0, err  # the levelling's roll, unseen by the positions
+
+
 def test_fit_needs_two_points() -> None:
     with pytest.raises(georef.GeorefError, match="at least 2"):
         georef.fit_levelled([georef.Observation(np.zeros(3), np.zeros(3), 1, 1, "camera", "a")], np.array([0, 0, 1.0]))
