@@ -11,8 +11,12 @@ the row axis undetermined (tilt errors up to 175 degrees measured). So:
    the IMU does not.
 2. *Fit*: scale, yaw and translation (4 DoF) to the GNSS positions, robust (soft-L1 on residuals in units
    of each fix's sigma). Two small tilts about the horizontal axes are fitted too, held to the levelled
-   attitude by a prior of ``level_sigma_deg``: the along-row tilt is then set by the GNSS heights where
-   they are good (RTK), and the roll about the row, which no collinear track can see, stays levelled.
+   attitude by a prior of ``level_sigma_deg``, except in the directions where the positions pin the tilt
+   better than that prior: there the positions alone set it. So the along-row tilt is set by the GNSS
+   heights where they are good (RTK); on a track that is no line (a curve, a headland, several rows) the
+   roll too, and a levelling degrees off is corrected; on a straight row the roll, which no collinear
+   track can see, stays levelled. ``fit.tilt_set_by`` in cameras.json says which (``levelling``,
+   ``both``, ``positions``).
 3. *Ground control points* (ODM gcp_list.txt), where given, are triangulated in the model from their
    image observations and enter the same fit with their own sigma; three or more that span an area fix
    the full attitude on their own.

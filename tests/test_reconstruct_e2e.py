@@ -189,3 +189,19 @@ def test_ground_control_points_fix_a_metre_off_track(small_pass: Path, tmp_path:
     assert frame is not None
     for o in georef.triangulate_gcps(sfm.read_model(tmp_path / "w" / "sfm"), geo.read_gcp(tmp_path / "gcp_list.txt"), frame):
         assert np.linalg.norm(sim.apply(o.model)[0] - o.world) < 0.025
+
+
+def test_the_same_input_gives_the_same_georeference(small_pass: Path, tmp_path: Path) -> None:
+    """Two runs of sfm + georef on the same images and positions: the same cameras to the last bit (the
+    mapper runs on one thread; measured on the 11 real castle photographs by bench/reconstruct_repeat.py)."""
+    from processing import georef, sfm
+
+    runs = []
+    for k in range(2):
+        ctx = StageContext(acq_dir=small_pass, work_dir=tmp_path / f"run{k}", images_dir=small_pass / "images",
+                           camera_path=small_pass / "camera.json")
+        sfm.run(ctx)
+        runs.append(json.loads((georef.run(ctx) / "cameras.json").read_text()))
+    a, b = ({c["name"]: c["center_local"] for c in r["cameras"]} for r in runs)
+    assert len(a) == 12 and a == b
+    assert runs[0]["transform_model_to_local"] == runs[1]["transform_model_to_local"]
