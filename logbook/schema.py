@@ -269,7 +269,7 @@ def _initial(db: sqlite_utils.Database) -> None:
     db.table("stock_observations").create_index(["acquisition_id"])
 
 
-@migration("0002_gnss_date_source")
+@migration("0003_gnss_date_source")
 def _gnss_date_source(db: sqlite_utils.Database) -> None:
     """Every fix row now carries a full UTC date-time in ``utc``; ``date_source`` says where its date
     came from: ``gnss`` (the receiver's RMC/ZDA) or ``host`` (the host clock, for a receiver that never

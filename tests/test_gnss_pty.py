@@ -146,7 +146,9 @@ def test_sim_url_through_the_driver() -> None:
 
 
 def test_bad_url_is_a_clear_error() -> None:
-    with pytest.raises(GnssError, match="nosuch"):
+    from device.errors import DeviceError
+
+    with pytest.raises(DeviceError, match="nosuch"):  # GnssError is one of the drivers' errors
         GnssReceiver("nosuch://x").start()
     with pytest.raises(GnssError, match="option"):
         GnssReceiver("sim://gnss?colour=red").start()
