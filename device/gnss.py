@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import bisect
 import contextlib
-import datetime as dt
 import logging
 import threading
 import time
@@ -24,7 +23,7 @@ from typing import Any
 import serial
 
 from device.errors import GnssError
-from device.nmea import COUNT_KINDS, PARTITION, Engine, Fix, NmeaParser, parse_lines, wall_now
+from device.nmea import COUNT_KINDS, PARTITION, Engine, Fix, NmeaParser, parse_lines, utc_text, wall_now
 
 __all__ = [
     "COUNT_KINDS", "PARTITION", "Engine", "Fix", "Gap", "GnssError", "GnssReceiver", "NmeaParser",
@@ -83,7 +82,7 @@ def interpolate(fixes: Sequence[Fix], t_mono: float) -> Fix:
     when = a.time + (b.time - a.time) * w
     return replace(
         near,
-        utc=when.astimezone(dt.UTC).isoformat(timespec="milliseconds").replace("+00:00", "Z"),
+        utc=utc_text(when),
         time=when,
         lat=_lerp(a.lat, b.lat, w),
         lon=_lerp_lon(a.lon, b.lon, w),

@@ -579,6 +579,11 @@ def _parse_wall(text: str) -> dt.datetime | None:
     return when if when.tzinfo is not None else None
 
 
+def utc_text(when: dt.datetime) -> str:
+    """An aware datetime as ISO 8601 UTC with milliseconds: ``2026-05-04T10:11:12.300Z``."""
+    return when.astimezone(dt.UTC).isoformat(timespec="milliseconds").replace("+00:00", "Z")
+
+
 def wall_now() -> str:
     """The host's wall clock, ISO 8601 UTC with milliseconds (record times; never for timeouts)."""
-    return dt.datetime.now(dt.UTC).isoformat(timespec="milliseconds").replace("+00:00", "Z")
+    return utc_text(dt.datetime.now(dt.UTC))
