@@ -83,7 +83,7 @@ class Framer:
         """End of the stream (end of a file, loss of the port): judge the open sentence; a new line starts."""
         if self._state == _SENTENCE:
             self._end_sentence(ended_by_binary=False)
-        self._state, self._bol = _GROUND, True
+        self._state, self._bol, self._after_junk = _GROUND, True, False
 
     # -- states ---------------------------------------------------------------------------------------
     def _in_ground(self, data: bytes, i: int) -> int:
