@@ -94,8 +94,10 @@ class Framer:
         c = data[i]
         if c == 0x0A:  # newline
             if self._bol:
-                self.counts["blank"] += 1
-            self._bol, self._after_junk = True, False
+                self.counts["blank"] += 1  # (a blank line does not end the suspicion of binary)
+            else:
+                self._after_junk = False
+            self._bol = True
             return i + 1
         line_start = self._bol and not self._after_junk  # a 0x0A in a binary message starts no line
         if c == 0x24:  # '$'

@@ -112,6 +112,18 @@ def test_long_lines_without_newline_are_framed_the_same_however_they_arrive(nois
     _check(whole, fixes, len(data))
 
 
+@settings(max_examples=300, deadline=None)
+@given(st.binary(max_size=1500), st.integers(1, 700))
+def test_a_sentence_glued_after_any_binary_is_found(noise: bytes, step: int) -> None:
+    """Binary bytes (a UBX message) of any content, then a sentence with no line break between: gpsd's
+    lexer resynchronises on its '$', and so does ours, however the reads cut the stream."""
+    data = b"\xb5\x62" + noise + "".join(VALID[:4]).encode()
+    for chunks in ([data], [data[i : i + step] for i in range(0, len(data), step)]):
+        parser, fixes = _run(chunks)
+        assert any(f.lat is not None and abs(f.lat - 46.78) < 1e-6 for f in fixes), fixes
+        assert parser.counts["parsed"] >= 4
+
+
 def test_valid_sentences_all_parse() -> None:
     data = "".join(VALID).encode()
     parser, fixes = _run([data])
