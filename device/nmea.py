@@ -350,7 +350,8 @@ class NmeaParser:
         self._held = []
 
     def _date_held_from_host(self) -> None:
-        """No date from the receiver: date the held epochs from the host clock when each was received."""
+        """No date from the receiver: date the held epochs from the host clock at the reception of the last
+        (the date nearest to it), the others from that one as :meth:`_date_held` does."""
         if not self._held:
             return
         last = self._held[-1]
