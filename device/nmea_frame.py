@@ -87,6 +87,10 @@ class Framer:
 
     # -- states ---------------------------------------------------------------------------------------
     def _in_ground(self, data: bytes, i: int) -> int:
+        c = data[i]
+        if c == 0x24:  # the usual case: the next sentence right away
+            self._open_sentence(bang=False)
+            return i + 1
         m = _NON_WHITESPACE.search(data, i)
         if m is None:
             return len(data)
@@ -132,6 +136,9 @@ class Framer:
         elif c in (0x0A, 0x0D):
             self._end_sentence(ended_by_binary=False)
             self._state = _GROUND
+            if c == 0x0D and data[end + 1 : end + 2] == b"\n":  # CR LF: the line is done too
+                end += 1
+                c = 0x0A
             if c == 0x0A:
                 self._bol, self._after_junk = True, False
         else:
