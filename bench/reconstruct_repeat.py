@@ -12,7 +12,9 @@ Prints one JSON line. The input is made once per invocation:
 Then ``vinemap reconstruct`` (the CLI, one process each) runs ``--runs`` times on the same inputs, each into
 its own folder. Reported: ``spread_mm`` (largest distance of any camera centre of any run from the same
 camera in run 0), ``to_truth_m`` (median camera distance to truth, per run), the fit's scale and tilt per
-run, and seconds. Heavy (about a minute a run on 2 cores): run it under ``nice``.
+run, and seconds. Heavy (about a minute a run on 2 cores): run it under ``nice``. The runs see this
+process's environment: ``VINEMAP_PROCESSING__SFM_IMAGE_SIZE=2000 VINEMAP_PROCESSING__SFM_MAX_FEATURES=16384``
+takes the final bundle adjustments past COLMAP's 50,000 residuals, where they would go multi-threaded.
 """
 
 from __future__ import annotations
