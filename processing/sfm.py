@@ -440,10 +440,11 @@ def map_database(db_path: Path, images_dir: Path, out_dir: Path, *, fixed_camera
 
     pycolmap.set_random_seed(options.seed)
     ip = pycolmap.IncrementalPipelineOptions()
-    # one thread: Ceres sums a multi-threaded bundle adjustment in a different order each run (measured
-    # 1e-14 differences on the castle once it is forced on), and the incremental mapper's thresholds turn
-    # such differences into other registrations and points now and then: the same input must give the
-    # same model. COLMAP goes multi-threaded only past 50,000 residuals, so small rows lose nothing.
+    # one thread: Ceres sums a multi-threaded bundle adjustment in a different order each run (two runs
+    # on the 11 castle photographs at 2000 px, past COLMAP's 50,000 residuals where it goes multi-threaded,
+    # differed by 5e-15; on one thread they are equal), and the incremental mapper's thresholds can turn
+    # such differences into other points and registrations: the same input must give the same model.
+    # Measured cost there: 13.3 s against 8.7-13.6 s on two threads (a loaded machine); none below 50,000.
     ip.num_threads = 1
     ip.random_seed = options.seed
     ip.multiple_models = True
