@@ -6,8 +6,8 @@ sentence at every ``$`` whatever came before it (and at a ``!`` that opens a lin
 sentence, well-formed but not ours), and a sentence runs over printable ASCII up to CR or LF. A byte
 outside printable ASCII ends it too. Whatever ended it, it is judged as a sentence when it has its ``*``
 or at least its address (a sentence glued *before* binary bytes still parses when its checksum holds; a
-cut one is ``truncated``), else it was a ``$`` byte inside a binary message and belongs to the junk
-around it. A ``#`` opening a line is a header or comment of a recorded log, up to the
+cut one is ``truncated``), or when text (CR, LF, ``$``, the end of the stream) cut it inside its address
+(``$GP``); else it was a ``$`` byte inside a binary message and belongs to the junk around it. A ``#`` opening a line is a header or comment of a recorded log, up to the
 end of the line (gpsd's regression logs); after a newline byte inside junk, ``#`` and ``!`` open nothing
 (binary payloads hold such bytes, and a comment would swallow the sentence glued after them). Everything else is garbage: one frame per run of junk between
 sentences and line ends, however long.
@@ -35,6 +35,7 @@ _SENTENCE_END = re.compile(rb"[^\x20-\x23\x25-\x7e]")  # anything but printable 
 _HEADER_END = re.compile(rb"[^\x20-\x7e\x80-\xff\t\r]")  # a comment runs over text (UTF-8 too) to its newline
 _JUNK_END = re.compile(rb"[$\n]")
 _ADDRESS = re.compile(rb"[A-Z][A-Z0-9]{2,7},")  # what a sentence starts with, after its '$'
+_ADDRESS_CUT = re.compile(rb"[A-Z][A-Z0-9]{0,7}")  # a sentence cut inside its address ("$GP")
 
 
 class Framer:
@@ -81,8 +82,8 @@ class Framer:
 
     def flush(self) -> None:
         """End of the stream (end of a file, loss of the port): judge the open sentence; a new line starts."""
-        if self._state == _SENTENCE:
-            self._end_sentence(ended_by_binary=False)
+        if self._state == _SENTENCE:  # cut by the end of the stream: a sentence, however short
+            self._end_sentence(ended_by_binary=False, cut=True)
         self._state, self._bol, self._after_junk = _GROUND, True, False
 
     # -- states ---------------------------------------------------------------------------------------
@@ -160,12 +161,13 @@ class Framer:
         self._state = _JUNK
         self._bol = False
 
-    def _end_sentence(self, *, ended_by_binary: bool) -> None:
+    def _end_sentence(self, *, ended_by_binary: bool, cut: bool = False) -> None:
         body = bytes(self._buf).rstrip(_WHITESPACE)
         self._buf.clear()
         self._state = _GROUND
         counts = self.counts
-        if not self._bang and b"*" not in body and not _ADDRESS.match(body):  # a '$' byte of binary
+        text_cut = not ended_by_binary and _ADDRESS_CUT.fullmatch(body)
+        if not (cut or self._bang or b"*" in body or _ADDRESS.match(body) or text_cut):  # a '$' byte of binary
             self._junk(continued=self._from_junk)
             return
         if ended_by_binary:
