@@ -4,7 +4,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-$(shell cksum pyproject.toml | cut -d' ' -f1)
 
-.PHONY: demo test check bench sysdeps clean
+.PHONY: demo test check bench sysdeps clean install uninstall
 
 demo: $(STAMP)
 	$(BIN)/vinemap demo
@@ -38,6 +38,16 @@ $(STAMP): pyproject.toml | sysdeps
 	$(BIN)/pip install -q -e '.[dev]'
 	rm -f $(VENV)/.installed-*
 	touch $@
+
+# the appliance on this machine (sudo), or staged into DESTDIR without root; logic in systemd/install.sh
+PREFIX ?= /opt/vinemap
+INSTALL_ENV = DESTDIR="$(DESTDIR)" PREFIX="$(PREFIX)" PYTHON="$(PYTHON)"
+
+install: $(if $(DESTDIR),,sysdeps)
+	$(INSTALL_ENV) systemd/install.sh install
+
+uninstall:
+	$(INSTALL_ENV) systemd/install.sh uninstall
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache .mypy_cache .ruff_cache

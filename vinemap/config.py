@@ -33,6 +33,27 @@ def config_path() -> Path:
     return Path(os.environ.get("VINEMAP_CONFIG", DEFAULT_CONFIG))
 
 
+class DoctorSettings(BaseModel):
+    """``vinemap doctor``: what a field install needs, in numbers."""
+
+    day_bytes: int = Field(
+        80_000_000_000,
+        ge=0,
+        description="Free space a day of rows needs in capture.data_dir: about 16 MB per capture (RGB JPEG and "
+        "four 16-bit TIFF bands), 250 captures per 100 m row, 20 rows.",
+    )
+    camera_free_bytes: int = Field(
+        4_000_000_000, ge=0, description="Free space a row of captures needs on the camera's own storage."
+    )
+    gnss_seconds: float = Field(2.0, gt=0, description="How long the doctor listens to the GNSS receiver.")
+    gnss_min_rate_hz: float = Field(
+        1.0, gt=0, description="Slowest fix rate the distance trigger can work with (10 Hz is best)."
+    )
+    clock_tolerance_s: float = Field(
+        1.0, gt=0, description="Largest difference between GNSS time and the system clock."
+    )
+
+
 class VinemapConfig(BaseSettings):
     """The appliance's effective configuration."""
 
@@ -48,6 +69,7 @@ class VinemapConfig(BaseSettings):
     capture: CaptureSettings = Field(default_factory=CaptureSettings)  # type: ignore[arg-type]
     processing: ProcessingSettings = Field(default_factory=ProcessingSettings)  # type: ignore[arg-type]
     server: ServerSettings = Field(default_factory=ServerSettings)  # type: ignore[arg-type]
+    doctor: DoctorSettings = Field(default_factory=DoctorSettings)  # type: ignore[arg-type]
 
     @model_validator(mode="after")
     def _paths_below_root(self) -> VinemapConfig:
@@ -78,6 +100,24 @@ class VinemapConfig(BaseSettings):
 def load(**overrides: Any) -> VinemapConfig:
     """The effective config; ``overrides`` win over environment and file."""
     return VinemapConfig(**overrides)
+
+
+class _Defaults(VinemapConfig):
+    @classmethod
+    def settings_customise_sources(
+        cls,
+        settings_cls: type[BaseSettings],
+        init_settings: PydanticBaseSettingsSource,
+        env_settings: PydanticBaseSettingsSource,
+        dotenv_settings: PydanticBaseSettingsSource,
+        file_secret_settings: PydanticBaseSettingsSource,
+    ) -> tuple[PydanticBaseSettingsSource, ...]:
+        return (init_settings,)
+
+
+def defaults() -> VinemapConfig:
+    """The documented defaults alone, neither file nor environment (what ``make install`` writes)."""
+    return _Defaults()  # type: ignore[call-arg]  # every field has a default
 
 
 def to_toml(config: BaseModel) -> str:
