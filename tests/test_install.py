@@ -131,7 +131,7 @@ def test_units_pass_systemd_analyze_verify(tree: Tree) -> None:
 
 # udev rules(7): KEY[{attr}] OP "value", comma separated; match keys compare (== !=), the others assign
 _MATCH = {"ACTION", "DEVPATH", "KERNEL", "KERNELS", "NAME", "SYMLINK", "SUBSYSTEM", "SUBSYSTEMS", "DRIVER",
-          "DRIVERS", "ATTR", "ATTRS", "SYSCTL", "ENV", "CONST", "TAG", "TAGS", "TEST", "PROGRAM", "RESULT"}
+          "DRIVERS", "ATTR", "ATTRS", "SYSCTL", "ENV", "CONST", "TAG", "TAGS", "TEST", "PROGRAM", "RESULT"}  # fmt: skip
 _ASSIGN = {"NAME", "SYMLINK", "OWNER", "GROUP", "MODE", "SECLABEL", "ATTR", "SYSCTL", "ENV", "TAG", "RUN",
            "LABEL", "GOTO", "IMPORT", "OPTIONS"}  # fmt: skip
 _TOKEN = re.compile(r'\s*([A-Z_]+)(\{[^}]+\})?\s*(==|!=|\+=|-=|:=|=)\s*"([^"]*)"\s*(,|$)')
@@ -167,7 +167,9 @@ def test_udev_rule_syntax(tree: Tree) -> None:
     assert udev_rule_errors('ATTR{idVendor}=="19cf", MODE=="0660"\nGOTO="nowhere"\n') == [
         "line 1: MODE cannot be matched", "GOTO 'nowhere' has no LABEL"]  # the checker can fail  # fmt: skip
     udevadm = shutil.which("udevadm")
-    has_verify = udevadm and subprocess.run([udevadm, "verify", "--help"], capture_output=True).returncode == 0
+    has_verify = (
+        udevadm and subprocess.run([udevadm, "verify", "--help"], capture_output=True).returncode == 0
+    )
     if has_verify:  # systemd >= 254
         run = subprocess.run([udevadm, "verify", str(rule)], capture_output=True, text=True, timeout=60)
         assert run.returncode == 0, run.stdout + run.stderr
