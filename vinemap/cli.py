@@ -12,6 +12,7 @@ import click
 # name -> (module under vinemap.commands, attribute, one-line help shown by `vinemap --help`)
 COMMANDS: dict[str, tuple[str, str, str]] = {
     "config": ("config", "config", "Show the effective configuration."),
+    "doctor": ("doctor", "doctor", "Check a field install, one line each, with the fix."),
     "gnss": ("gnss", "gnss", "Log or replay a GNSS receiver (NMEA)."),
     "camera": ("camera", "camera", "Talk to a Parrot Sequoia over PTP (info, capture, download, sunshine)."),
     "sim": ("sim", "sim", "Synthetic vineyard: worlds, passes, previews."),
