@@ -138,7 +138,9 @@ _TOKEN = re.compile(r'\s*([A-Z_]+)(\{[^}]+\})?\s*(==|!=|\+=|-=|:=|=)\s*"([^"]*)"
 
 
 def udev_rule_errors(text: str) -> list[str]:
-    errors, labels, gotos = [], set(), set()
+    errors: list[str] = []
+    labels: set[str] = set()
+    gotos: set[str] = set()
     for n, line in enumerate(text.splitlines(), 1):
         if not line.strip() or line.lstrip().startswith("#"):
             continue
@@ -167,10 +169,8 @@ def test_udev_rule_syntax(tree: Tree) -> None:
     assert udev_rule_errors('ATTR{idVendor}=="19cf", MODE=="0660"\nGOTO="nowhere"\n') == [
         "line 1: MODE cannot be matched", "GOTO 'nowhere' has no LABEL"]  # the checker can fail  # fmt: skip
     udevadm = shutil.which("udevadm")
-    has_verify = (
-        udevadm and subprocess.run([udevadm, "verify", "--help"], capture_output=True).returncode == 0
-    )
-    if has_verify:  # systemd >= 254
+    if udevadm and subprocess.run([udevadm, "verify", "--help"], capture_output=True).returncode == 0:
+        # systemd >= 254
         run = subprocess.run([udevadm, "verify", str(rule)], capture_output=True, text=True, timeout=60)
         assert run.returncode == 0, run.stdout + run.stderr
 
