@@ -144,3 +144,21 @@ def test_clock_off_from_gnss_is_red() -> None:
     assert vs.status == FAIL and "+4.20 s" in vs.detail and "chrony" in vs.fix
     assert sync.status == FAIL
     assert [c.status for c in clock_checks(True, None, 1.0)] == [OK, SKIP]
+
+
+def test_devices_held_by_a_running_capture_daemon_are_judged_from_its_status(field: Path) -> None:
+    from tests.hil_mocks.capture_rig import rig
+
+    with rig() as r:
+        r.db().close()  # the daemon's queued fixes are committed
+        env = {"VINEMAP_CAPTURE__SOCKET": str(r.daemon.settings.socket),
+               "VINEMAP_LOGBOOK__PATH": str(r.tmp / "logbook.sqlite")}  # fmt: skip
+        code, checks = doctor(env=env)
+        assert r.daemon.link.connected  # the doctor did not take the camera away from the daemon
+    assert checks["camera"]["status"] == OK and "held by the capture daemon" in checks["camera"]["detail"]
+    assert "serial PISIMULATED" in checks["camera"]["detail"]
+    assert checks["gnss port"]["status"] == OK and checks["gnss fix"]["status"] == OK
+    assert checks["camera storage"]["status"] == SKIP
+    # the clock and the accuracy from the fixes the daemon logged (its receiver's NMEA is dated)
+    assert checks["clock vs gnss"]["status"] == OK and checks["gnss accuracy"]["status"] == OK
+    assert code == (1 if red(checks) else 0)

@@ -202,3 +202,9 @@ def test_rerun_keeps_config_tokens_data_then_uninstall_keeps_data(tree: Tree) ->
         assert not tree.p(f"/etc/systemd/system/{unit}").exists()
     assert not tree.p(f"/etc/udev/rules.d/{RULE}").exists()
     assert conf.read_bytes() == edited and row.read_bytes() == b"\xff\xd8 a capture"
+
+
+def test_install_on_the_system_needs_root(tree: Tree) -> None:
+    cmd = [*_unprivileged(), "make", "-C", str(REPO), "--no-print-directory", "install", f"PYTHON={sys.executable}"]
+    run = subprocess.run(cmd, env=tree.env, capture_output=True, text=True, timeout=120)
+    assert run.returncode != 0 and "run as root: sudo make install" in run.stderr, run.stdout + run.stderr

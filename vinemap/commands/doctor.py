@@ -8,6 +8,7 @@ opened a second time. Exit status 1 when any line is red; ``--json`` for the off
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import ctypes.util
 import datetime as dt
@@ -22,7 +23,6 @@ import threading
 import time
 import urllib.request
 from collections.abc import Callable, Iterator
-from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -127,7 +127,7 @@ def _in_group(user: str, group: str) -> bool:
         return False
 
 
-@contextmanager
+@contextlib.contextmanager
 def open_camera(url: str, timeout_s: float) -> Iterator[tuple[Check, Sequoia | None]]:
     """The camera line (the PTP session opens) and the open camera, closed afterwards."""
     from device.errors import DeviceError, DeviceNotFound
@@ -266,7 +266,8 @@ def check_gnss_accuracy(fixes: list[Fix]) -> Check:
                  f"(GST){'' if last.sigma_alt_m is None else f', {last.sigma_alt_m:.2f} m up'}")  # fmt: skip
 
 
-def gnss_from_daemon(status: dict[str, Any]) -> list[Check]:
+def gnss_from_daemon(status: dict[str, Any], logged: dict[str, Any] | None) -> list[Check]:
+    """The GNSS lines from the daemon's status, the accuracy from the latest fix it logged."""
     g = status.get("gnss") or {}
     held = "held by the capture daemon"
     if not g.get("connected"):
@@ -279,7 +280,31 @@ def gnss_from_daemon(status: dict[str, Any]) -> list[Check]:
     fixed = g.get("lat") is not None and not g.get("fix_lost")
     fix = (Check("gnss fix", OK, f"quality {g.get('quality')}, {g.get('age_s')} s old") if fixed else
            Check("gnss fix", FAIL, "no current position fix", "give the antenna open sky and wait"))  # fmt: skip
-    return [port, sentences, fix, Check("gnss accuracy", SKIP, held)]
+    if logged is None or logged.get("sigma_lat_m") is None or logged.get("sigma_lon_m") is None:
+        accuracy = Check("gnss accuracy", SKIP, "no logged fix with GST sigmas")
+    else:
+        accuracy = Check("gnss accuracy", OK, f"receiver claims {logged['sigma_lat_m']:.2f} m N, "
+                         f"{logged['sigma_lon_m']:.2f} m E (GST, logged {logged['recv_wall']})")  # fmt: skip
+    return [port, sentences, fix, accuracy]
+
+
+def logged_fix(path: Path) -> dict[str, Any] | None:
+    """The latest fix in the logbook (the daemon's), or None."""
+    from logbook.api_queries import latest_fix
+
+    if not path.exists():
+        return None
+    try:
+        with contextlib.closing(sqlite3.connect(f"file:{path}?mode=ro", uri=True, timeout=5)) as db:
+            return latest_fix(db)
+    except sqlite3.Error:
+        return None
+
+
+def _wall(text: str | None) -> dt.datetime | None:
+    if not text or "T" not in text:  # a time of day without its date cannot be compared
+        return None
+    return dt.datetime.fromisoformat(text.replace("Z", "+00:00"))
 
 
 # -- clock ----------------------------------------------------------------------------------------------
@@ -299,10 +324,15 @@ def kernel_clock_synced() -> bool | None:
 def gnss_offset_s(fixes: list[Fix]) -> float | None:
     """GNSS time minus the system clock at receipt, from the latest dated fix."""
     last = next((f for f in reversed(fixes) if f.time is not None), None)
-    if last is None or last.time is None:
+    received = _wall(last.recv_wall) if last is not None else None
+    if last is None or last.time is None or received is None:
         return None
-    received = dt.datetime.fromisoformat(last.recv_wall.replace("Z", "+00:00"))
     return (last.time - received).total_seconds()
+
+
+def logged_offset_s(logged: dict[str, Any] | None) -> float | None:
+    gnss, received = (_wall(logged.get("utc")), _wall(logged.get("recv_wall"))) if logged else (None, None)
+    return None if gnss is None or received is None else (gnss - received).total_seconds()
 
 
 def clock_checks(synced: bool | None, offset: float | None, tolerance: float) -> list[Check]:
@@ -424,7 +454,9 @@ def run_checks(conf: VinemapConfig) -> list[Check]:
     checks = camera_checks(conf, daemon)
     offset = None
     if daemon is not None:
-        checks += gnss_from_daemon(daemon)
+        logged = logged_fix(conf.logbook.path)
+        checks += gnss_from_daemon(daemon, logged)
+        offset = logged_offset_s(logged)
     else:
         heard = listen_gnss(conf)
         checks.append(heard.port)
