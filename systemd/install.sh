@@ -48,6 +48,13 @@ preflight() {
   if ! staged && [ "$(id -u)" != 0 ]; then
     die "run as root: sudo make install (or make install DESTDIR=DIR to stage a tree without root)"
   fi
+  "$PYTHON" -c 'import sys; sys.exit(sys.version_info < (3, 11))' 2>/dev/null \
+    || die "$PYTHON is missing or older than 3.11; give another one: make install PYTHON=/usr/bin/python3.11"
+  case " ${VENV_ARGS:-} " in
+    *" --without-pip "*) ;;
+    *) "$PYTHON" -c 'import ensurepip, venv' 2>/dev/null \
+         || die "$PYTHON cannot create a venv: sudo apt-get install python3-venv" ;;
+  esac
 }
 
 make_user() {
@@ -98,7 +105,7 @@ install_program() {
   install -m 0644 "$SRC/README.md" "$ROOT/README.md"
   if staged; then
     # scripts and pyvenv.cfg name the staging path; the tree runs from PREFIX once unpacked
-    grep -lIZ -- "$ROOT" "$VENV/pyvenv.cfg" $(find "$VENV/bin" -maxdepth 1 -type f) 2>/dev/null \
+    { find "$VENV/bin" "$VENV/pyvenv.cfg" -maxdepth 1 -type f -exec grep -lIZ -- "$ROOT" {} + || true; } \
       | xargs -0 -r sed -i "s|$ROOT|$PREFIX|g"
   fi
   say "program in $PREFIX ($([ "$fresh" = 1 ] && echo installed || echo upgraded in place))"
