@@ -41,6 +41,7 @@ say() { printf 'vinemap install: %s\n' "$*"; }
 die() { printf 'vinemap install: %s\n' "$*" >&2; exit 1; }
 staged() { [ -n "$DESTDIR" ]; }
 systemd_running() { ! staged && [ -d /run/systemd/system ] && command -v systemctl >/dev/null; }
+udev_running() { ! staged && [ -S /run/udev/control ] && command -v udevadm >/dev/null; }
 
 preflight() {
   case "$PREFIX" in /*) ;; *) die "PREFIX must be an absolute path, not '$PREFIX'" ;; esac
@@ -166,9 +167,9 @@ install_units() {
     chmod 0644 "$DESTDIR$UNIT_DIR/$unit"
   done
   install -m 0644 "$SRC/systemd/$RULE" "$DESTDIR$UDEV_DIR/$RULE"
-  if command -v udevadm >/dev/null && ! staged; then
-    udevadm control --reload || true
-    udevadm trigger --subsystem-match=usb --attr-match=idVendor=19cf || true
+  if udev_running; then
+    udevadm control --reload
+    udevadm trigger --subsystem-match=usb --attr-match=idVendor=19cf  # a camera already plugged in
   fi
   if systemd_running; then
     systemctl daemon-reload
@@ -202,7 +203,7 @@ do_uninstall() {
   for unit in "${UNITS[@]}"; do rm -f "$DESTDIR$UNIT_DIR/$unit"; done
   rm -f "$DESTDIR$UDEV_DIR/$RULE"
   if systemd_running; then systemctl daemon-reload; fi
-  if command -v udevadm >/dev/null && ! staged; then udevadm control --reload || true; fi
+  if udev_running; then udevadm control --reload; fi
   rm -rf "$VENV"
   rm -f "$ROOT/README.md"
   rmdir "$ROOT" 2>/dev/null || say "left $PREFIX: it holds files not installed by vinemap"

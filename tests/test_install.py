@@ -208,3 +208,47 @@ def test_install_on_the_system_needs_root(tree: Tree) -> None:
     cmd = [*_unprivileged(), "make", "-C", str(REPO), "--no-print-directory", "install", f"PYTHON={sys.executable}"]
     run = subprocess.run(cmd, env=tree.env, capture_output=True, text=True, timeout=120)
     assert run.returncode != 0 and "run as root: sudo make install" in run.stderr, run.stdout + run.stderr
+
+
+# `sudo make install` itself, on this machine's real paths but in a private mount namespace whose /etc, /opt
+# and /var/lib are copies on a tmpfs: the user, the ownerships and the token are real, nothing leaks out.
+REAL = r"""
+set -e
+mount -t tmpfs tmpfs "$BASE"
+cp -a /etc "$BASE/etc" && mount --bind "$BASE/etc" /etc
+mkdir "$BASE/opt" "$BASE/varlib" && mount --bind "$BASE/opt" /opt && mount --bind "$BASE/varlib" /var/lib
+make -C "$REPO" -s install "PYTHON=$PY" > "$BASE/first.log" 2>&1 || { cat "$BASE/first.log"; exit 1; }
+cp /etc/vinemap/vinemap.toml "$BASE/before.toml"
+make -C "$REPO" -s install "PYTHON=$PY" > "$BASE/second.log" 2>&1 || { cat "$BASE/second.log"; exit 1; }
+cmp -s "$BASE/before.toml" /etc/vinemap/vinemap.toml && echo "config=unchanged"
+echo "groups=$(id -nG vinemap)"
+stat -c 'stat=%a %U:%G %n' /etc/vinemap /etc/vinemap/vinemap.toml /var/lib/vinemap /var/lib/vinemap/data
+echo "tokens=$(grep -c '^sha256' /etc/vinemap/vinemap.toml)"
+cat "$BASE/first.log" "$BASE/second.log" | grep -e 'vinemap install:' -e 'token (shown once'
+make -C "$REPO" -s uninstall 2>&1 | grep 'vinemap install:'
+test ! -e /opt/vinemap && echo "program=removed"
+test -f /etc/vinemap/vinemap.toml && test -d /var/lib/vinemap/data && id vinemap >/dev/null && echo "kept=yes"
+"""
+
+
+@pytest.mark.slow
+def test_sudo_make_install_for_real_in_a_private_mount_namespace(tree: Tree, tmp_path: Path) -> None:
+    unshare = shutil.which("unshare")
+    if os.geteuid() != 0 or unshare is None or shutil.which("useradd") is None:
+        pytest.skip("needs root, unshare and useradd (the staged install above runs anywhere)")
+    probe = subprocess.run([unshare, "--mount", "true"], capture_output=True)
+    if probe.returncode != 0:
+        pytest.skip(f"no mount namespaces here: {probe.stderr.decode().strip()}")
+    base = tmp_path / "ns"
+    base.mkdir()
+    env = {**tree.env, "BASE": str(base), "REPO": str(REPO), "PY": sys.executable}
+    run = subprocess.run([unshare, "--mount", "--propagation", "private", "bash", "-c", REAL], env=env,
+                         capture_output=True, text=True, timeout=300)  # fmt: skip
+    out = run.stdout
+    assert run.returncode == 0, out + run.stderr
+    assert "config=unchanged" in out and "program=removed" in out and "kept=yes" in out
+    assert {"vinemap", "dialout", "plugdev", "input"} <= set(out.split("groups=")[1].split("\n")[0].split())
+    assert "stat=750 root:vinemap /etc/vinemap\n" in out and "stat=640 root:vinemap /etc/vinemap/vinemap.toml" in out
+    assert "stat=750 vinemap:vinemap /var/lib/vinemap\n" in out and "stat=750 vinemap:vinemap /var/lib/vinemap/data" in out
+    assert out.count("give it to admin") == 1 and "tokens=1" in out  # printed once, kept by the upgrade
+    assert "created system user vinemap" in out and "upgraded in place" in out

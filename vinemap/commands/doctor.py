@@ -14,6 +14,7 @@ import ctypes.util
 import datetime as dt
 import grp
 import json
+import logging
 import os
 import shutil
 import sqlite3
@@ -207,7 +208,8 @@ def listen_gnss(conf: VinemapConfig) -> Listening:
                       accept_simulated=gs.accept_simulated)  # fmt: skip
     fix_port = f"set gnss.port in {CONFIG_HINT} (a device such as /dev/ttyACM0, or sim://gnss?... virtual)"
     try:
-        rx.start()
+        with _quiet("device.gnss"):  # its "retrying" warning: the red line says it
+            rx.start()
     except GnssError as err:
         return Listening(Check("gnss port", FAIL, str(err), fix_port), [], {}, 0.0)
     try:
@@ -220,6 +222,17 @@ def listen_gnss(conf: VinemapConfig) -> Listening:
     finally:
         rx.close()
     return Listening(Check("gnss port", OK, f"{gs.port} open at {gs.baudrate} baud"), fixes, rx.counts, seconds)
+
+
+@contextlib.contextmanager
+def _quiet(name: str) -> Iterator[None]:
+    log = logging.getLogger(name)
+    level = log.level
+    log.setLevel(logging.ERROR)
+    try:
+        yield
+    finally:
+        log.setLevel(level)
 
 
 def _port_fix(error: str | None, fix_port: str) -> str:
