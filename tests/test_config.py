@@ -55,3 +55,14 @@ def test_every_command_has_help() -> None:
         for sub in getattr(cmd, "commands", {}):
             res = runner.invoke(main, [name, sub, "--help"])
             assert res.exit_code == 0 and "Usage" in res.output, f"{name} {sub}"
+
+
+def test_config_show_defaults_ignores_file_and_environment(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    path = tmp_path / "vinemap.toml"
+    path.write_text('[gnss]\nport = "/dev/ttyUSB3"\n')
+    monkeypatch.setenv("VINEMAP_CONFIG", str(path))
+    monkeypatch.setenv("VINEMAP_CAMERA__URL", "sim://sequoia")
+    assert cfg.load().gnss.port == "/dev/ttyUSB3"
+    out = CliRunner().invoke(main, ["config", "show", "--defaults"]).output
+    assert 'port = "/dev/ttyACM0"' in out and 'url = "usb://19cf:5039"' in out and "[doctor]" in out
+    assert cfg.defaults().camera.url == "usb://19cf:5039"

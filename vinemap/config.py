@@ -10,7 +10,7 @@ from __future__ import annotations
 import json
 import os
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 from pydantic import BaseModel, Field, model_validator
 from pydantic_settings import (
@@ -58,6 +58,7 @@ class VinemapConfig(BaseSettings):
     """The appliance's effective configuration."""
 
     model_config = SettingsConfigDict(env_prefix="VINEMAP_", env_nested_delimiter="__", extra="forbid")
+    defaults_only: ClassVar[bool] = False  # True: neither file nor environment (see defaults())
 
     root: Path = Field(
         Path("/var/lib/vinemap"),
@@ -94,6 +95,8 @@ class VinemapConfig(BaseSettings):
         dotenv_settings: PydanticBaseSettingsSource,
         file_secret_settings: PydanticBaseSettingsSource,
     ) -> tuple[PydanticBaseSettingsSource, ...]:
+        if cls.defaults_only:
+            return (init_settings,)
         return (init_settings, env_settings, TomlConfigSettingsSource(settings_cls, toml_file=config_path()))
 
 
@@ -103,16 +106,7 @@ def load(**overrides: Any) -> VinemapConfig:
 
 
 class _Defaults(VinemapConfig):
-    @classmethod
-    def settings_customise_sources(
-        cls,
-        settings_cls: type[BaseSettings],
-        init_settings: PydanticBaseSettingsSource,
-        env_settings: PydanticBaseSettingsSource,
-        dotenv_settings: PydanticBaseSettingsSource,
-        file_secret_settings: PydanticBaseSettingsSource,
-    ) -> tuple[PydanticBaseSettingsSource, ...]:
-        return (init_settings,)
+    defaults_only: ClassVar[bool] = True
 
 
 def defaults() -> VinemapConfig:
