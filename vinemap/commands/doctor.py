@@ -23,7 +23,7 @@ import subprocess
 import threading
 import time
 import urllib.request
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -158,7 +158,13 @@ def open_camera(url: str, timeout_s: float) -> Iterator[tuple[Check, Sequoia | N
 
 
 def check_camera_storage(cam: Sequoia, need: int) -> Check:
-    stores = cam.storages()
+    from device.errors import DeviceError
+
+    try:
+        stores = cam.storages()
+    except DeviceError as err:
+        return Check("camera storage", FAIL, f"the camera does not list its storage: {err}",
+                     "unplug and replug the camera; power-cycle it if that does not help")  # fmt: skip
     if not stores:
         return Check("camera storage", FAIL, "the camera reports no storage",
                      "insert the SD card or power-cycle the camera")  # fmt: skip
@@ -381,15 +387,14 @@ def check_disk(data_dir: Path, need: int) -> Check:
     return Check("disk", OK, f"{text}, a day of rows needs {_gb(need)}")
 
 
-def service_checks(run: Callable[[list[str]], str] | None = None) -> list[Check]:
+def service_checks() -> list[Check]:
     if shutil.which("systemctl") is None or not Path("/run/systemd/system").is_dir():
         return [Check(f"service {u}", SKIP, "not installed: systemd is not running on this machine")
                 for u in UNITS]  # fmt: skip
-    run = run or _systemctl
-    return [_service(u, run(["show", "-p", "LoadState,ActiveState,SubState,UnitFileState", u])) for u in UNITS]
+    return [_service(u, _systemctl("show", "-p", "LoadState,ActiveState,SubState,UnitFileState", u)) for u in UNITS]
 
 
-def _systemctl(args: list[str]) -> str:
+def _systemctl(*args: str) -> str:
     return subprocess.run(["systemctl", *args], capture_output=True, text=True, timeout=10).stdout
 
 
@@ -410,6 +415,7 @@ def check_server(conf: VinemapConfig) -> Check:
     s = conf.server
     tls = s.tls_cert is not None and s.tls_key is not None
     host = "127.0.0.1" if s.host in ("0.0.0.0", "::", "") else s.host
+    host = f"[{host.strip('[]')}]" if ":" in host else host  # an IPv6 address in a URL
     url = f"{'https' if tls else 'http'}://{host}:{s.port}/api/v1/health"
     context = ssl._create_unverified_context() if tls else None  # liveness only; the certificate is the farm's
     try:
@@ -497,6 +503,9 @@ def doctor(camera_url: str | None, gnss_port: str | None, as_json: bool) -> None
 
     try:
         conf = cfg.load()
+    except PermissionError as err:
+        checks = [Check("config", FAIL, f"{cfg.config_path()}: {err}",
+                        "run it with sudo: the config is readable by root and the vinemap group only")]  # fmt: skip
     except Exception as err:  # pydantic ValidationError or TOML syntax: nothing else can be checked
         checks = [Check("config", FAIL, f"{cfg.config_path()}: {err}", "fix the file; vinemap config show")]
     else:
