@@ -97,9 +97,10 @@ def test_missing_gnss_port_is_red_with_the_fix(field: Path) -> None:
 
 
 def test_nearly_full_disk_is_red_with_the_fix(field: Path) -> None:
-    need = free_bytes(field) + 1  # one byte more than there is: the disk is full for a day of rows
+    # twice what there is: the disk is too full for a day of rows (other writers on it move free space a little)
+    need = 2 * free_bytes(field) + 1
     code, checks = doctor(env={"VINEMAP_DOCTOR__DAY_BYTES": str(need)})
-    assert code == 1 and red(checks) == {"disk"}
+    assert code == 1 and red(checks) == {"disk"}, checks
     assert "make room" in checks["disk"]["fix"] and "doctor.day_bytes" in checks["disk"]["detail"]
 
 
