@@ -12,7 +12,8 @@
 #                (a token baked into an image would be the same on every machine); for packaging and tests
 #   PREFIX       program folder (default /opt/vinemap); the units' paths follow it
 #   PYTHON       interpreter for the venv (default python3, 3.11 or newer)
-#   WHEELS       a folder of wheels (`pip wheel -w DIR .` on a connected machine): offline install from it
+#   WHEELS       a folder of wheels (`pip wheel -w DIR . setuptools wheel` on a connected machine, same
+#                platform): offline install from it
 #   VENV_ARGS    extra `python -m venv` arguments (e.g. --system-site-packages)
 #   PIP_ARGS     extra `pip install` arguments (e.g. --no-deps --no-build-isolation)
 #   REUSE_SITE   a site-packages folder the new venv also sees (one .pth line): with PIP_ARGS=--no-deps the
