@@ -30,9 +30,9 @@ import httpx
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from bench.support.logbook_fill import RecordingDaemon, fill  # noqa: E402
 from capture.control import ControlServer  # noqa: E402
 from logbook import Logbook  # noqa: E402
-from tests.hil_mocks.logbook_fill import RecordingDaemon, fill  # noqa: E402
 
 SECRET = "vm_bench-secret"
 

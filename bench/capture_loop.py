@@ -27,7 +27,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from tests.hil_mocks.capture_rig import Row, percentile, rig, sized_source  # noqa: E402
+from bench.support.capture_rig import Row, percentile, rig, sized_source  # noqa: E402
 
 
 def main() -> None:
@@ -63,8 +63,8 @@ def main() -> None:
         if d.sm.state.value == "finishing":  # the files still on the camera are not this bench's business
             d.stop_recording(force=True)
         caps = r.captures()
-        lat = [x * 1e3 for x in d.latencies]
-        late = [x * 1e3 for x in d.lateness]
+        lat = [x * 1e3 for x in d.recorder.latencies]
+        late = [x * 1e3 for x in d.recorder.lateness]
         truth = [r.feed.truth(c["trigger_mono"]) for c in caps]
         err = [abs(b - a - args.spacing) for a, b in zip(truth, truth[1:], strict=False)]
         out = {
@@ -82,11 +82,11 @@ def main() -> None:
             "failed_triggers": (d.last_acq or {}).get("failed_triggers"), "usb_mbps": args.usb_mbps,
             "rgb_mb": args.rgb_mb, "band_mb": args.band_mb, "chunk_kb": args.chunk_kb,
         }  # fmt: skip
-        host = [(lt + p[1] + p[2]) * 1e3 for lt, p in zip(d.lateness, d.phases, strict=False)]
+        host = [(lt + p[1] + p[2]) * 1e3 for lt, p in zip(d.recorder.lateness, d.recorder.phases, strict=False)]
         out["host_p50_ms"] = round(percentile(host, 0.5), 2)  # lateness + readings + commit: the daemon's part
         out["host_p99_ms"] = round(percentile(host, 0.99), 2)
         for i, name in enumerate(("capture", "readings", "commit")):
-            ph = [p[i] * 1e3 for p in d.phases]
+            ph = [p[i] * 1e3 for p in d.recorder.phases]
             out[f"{name}_p50_ms"] = round(percentile(ph, 0.5), 2)
             out[f"{name}_p99_ms"] = round(percentile(ph, 0.99), 2)
         out["pass"] = out["latency_p99_ms"] < 50.0

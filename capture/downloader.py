@@ -15,7 +15,6 @@ this run and reported.
 
 from __future__ import annotations
 
-import datetime as dt
 import errno
 import hashlib
 import logging
@@ -31,6 +30,7 @@ from capture.camera import BackgroundHold, CameraLink
 from device.errors import DeviceDisconnected, DeviceError, OperationFailed
 from device.sequoia import Sequoia
 from logbook.db import Logbook, LogbookError
+from logbook.times import utc_iso
 
 logger = logging.getLogger(__name__)
 
@@ -72,6 +72,14 @@ def free_bytes(path: Path) -> int:
     return st.f_bavail * st.f_frsize
 
 
+def low_disk(path: Path, min_free_mb: float) -> str | None:
+    """Why ``path`` is too full to record into (under ``min_free_mb`` MB free), or ``None``."""
+    free = free_bytes(path)
+    if free < min_free_mb * 1e6:
+        return f"disk full: {free / 1e6:.1f} MB free in {path} (min_free_mb {min_free_mb:g})"
+    return None
+
+
 def sha256_file(path: Path) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as f:
@@ -89,6 +97,8 @@ def is_disk_full(err: BaseException) -> bool:
         err = err.__cause__ or err.__context__  # type: ignore[assignment]
     return False
 
+
+NOT_STARTED: dict[str, Any] = {"paused": None, "files": 0, "bytes": 0, "resumed": 0, "given_up": 0, "disk_full": None}
 
 Event = Callable[[str, str, str, dict[str, Any], int | None], object]  # source, kind, message, data, acq
 
@@ -156,6 +166,12 @@ class Downloader:
         with self._cond:
             self._paused = False
             self._cond.notify_all()
+
+    def report(self) -> dict[str, Any]:
+        """The downloads part of the daemon's status."""
+        s = self.stats
+        return {"paused": self.paused, "files": s.files, "bytes": s.bytes, "resumed": s.resumed,
+                "given_up": s.given_up, "disk_full": self.disk_full}  # fmt: skip
 
     @property
     def paused(self) -> bool:
@@ -318,7 +334,7 @@ class Downloader:
 
     def _commit(self, img: PendingImage, dest: Path, size: int, sha: str, *, resumed: bool = False,
                 adopted: bool = False) -> None:
-        now = dt.datetime.now(dt.UTC).isoformat(timespec="milliseconds").replace("+00:00", "Z")
+        now = utc_iso()
 
         def op(conn: sqlite3.Connection) -> int:
             conn.execute(

@@ -13,9 +13,9 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
-Record = dict[str, Any]
+from logbook.acquisitions import OPEN_STATES, AcquisitionState, marks
 
-ACTIVE_STATES = ("starting", "recording", "finishing")
+Record = dict[str, Any]
 
 
 class PromoteError(Exception):
@@ -104,9 +104,10 @@ def get_acquisition(conn: sqlite3.Connection, acquisition_id: int) -> Record | N
 
 def active_acquisition(conn: sqlite3.Connection) -> Record | None:
     """The newest acquisition still being recorded, if any."""
-    marks = ", ".join("?" * len(ACTIVE_STATES))
     return _one(
-        conn, f"{_ACQUISITION_SELECT} WHERE a.state IN ({marks}) ORDER BY a.id DESC LIMIT 1", ACTIVE_STATES
+        conn,
+        f"{_ACQUISITION_SELECT} WHERE a.state IN ({marks(OPEN_STATES)}) ORDER BY a.id DESC LIMIT 1",
+        OPEN_STATES,
     )
 
 
@@ -125,7 +126,7 @@ def promote_reference(conn: sqlite3.Connection, acquisition_id: int, at: str) ->
         raise PromoteError("not_found", f"no acquisition {acquisition_id}")
     if not acq["row"]:
         raise PromoteError("conflict", f"acquisition {acquisition_id} has no row yet; assign one first")
-    if acq["state"] != "closed":
+    if acq["state"] != AcquisitionState.CLOSED:
         raise PromoteError("conflict", f"acquisition {acquisition_id} is {acq['state']}, not closed")
     previous = conn.execute(
         "SELECT reference_acquisition_id FROM rows WHERE name = ?", [acq["row"]]

@@ -19,6 +19,7 @@ from concurrent.futures import Future
 from typing import Any, Protocol
 
 from logbook.db import Logbook
+from logbook.times import utc_iso
 
 logger = logging.getLogger(__name__)
 
@@ -166,7 +167,7 @@ class FixLogger:
     # -- counts and gaps ------------------------------------------------------------------------------
     def write_counts(self, counts: Mapping[str, int]) -> Future[int]:
         """Upsert the session's counts by kind (the latest totals replace the stored ones)."""
-        now = dt.datetime.now(dt.UTC).isoformat(timespec="milliseconds").replace("+00:00", "Z")
+        now = utc_iso()
         rows = [(self.session, kind, int(n), now) for kind, n in counts.items()]
         fut = self.logbook.submit(lambda conn: conn.executemany(_UPSERT_STAT, rows).rowcount)
         with self._lock:

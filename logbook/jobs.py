@@ -11,11 +11,15 @@ import sqlite3
 from dataclasses import dataclass
 from typing import Any
 
+from logbook.acquisitions import AcquisitionState
+from logbook.times import utc_iso
+
 STAGE_STATES = ("running", "done", "failed")
 
 
 def now_iso(offset_s: float = 0.0) -> str:
-    return (dt.datetime.now(dt.UTC) + dt.timedelta(seconds=offset_s)).isoformat(timespec="milliseconds")
+    """Now (plus ``offset_s``) as the logbook writes times."""
+    return utc_iso(dt.datetime.now(dt.UTC) + dt.timedelta(seconds=offset_s))
 
 
 @dataclass(frozen=True)
@@ -49,7 +53,8 @@ def queue(conn: sqlite3.Connection, acquisition_id: int) -> int:
 def queue_closed(conn: sqlite3.Connection) -> list[int]:
     """Queue a job for every closed acquisition that has none yet (the daemon's close is enough)."""
     rows = conn.execute(
-        "SELECT id FROM acquisitions WHERE state='closed' AND id NOT IN (SELECT acquisition_id FROM jobs)"
+        "SELECT id FROM acquisitions WHERE state=? AND id NOT IN (SELECT acquisition_id FROM jobs)",
+        (AcquisitionState.CLOSED,),
     ).fetchall()
     return [queue(conn, r[0]) for r in rows]
 

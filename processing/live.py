@@ -20,12 +20,13 @@ from pathlib import Path
 from typing import Any
 
 from logbook import connect
+from logbook.acquisitions import AcquisitionState, marks
 from processing.ingest import work_dir_of
 from processing.settings import ProcessingSettings
 
 logger = logging.getLogger(__name__)
 
-OPEN_STATES = ("recording", "finishing")
+OPEN_STATES = (AcquisitionState.RECORDING, AcquisitionState.FINISHING)
 
 
 @dataclass
@@ -56,7 +57,8 @@ class Follower:
             conn = connect(self.logbook, readonly=True)
             try:
                 acq = conn.execute(
-                    f"SELECT id, uuid FROM acquisitions WHERE state IN {OPEN_STATES} ORDER BY id DESC LIMIT 1"
+                    f"SELECT id, uuid FROM acquisitions WHERE state IN ({marks(OPEN_STATES)}) ORDER BY id DESC LIMIT 1",
+                    OPEN_STATES,
                 ).fetchone()
                 cur = self._current
                 if cur is not None and (acq is None or acq[0] != cur.acquisition_id):

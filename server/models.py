@@ -285,9 +285,9 @@ class Capture(Model):
         return cls.model_validate(
             {
                 **rec,
-                "sunshine": _json_list(rec.get("sunshine"), int),
-                "temperatures": _json_list(rec.get("temperatures"), float, nullable=True),
-                "angles": _json_list(rec.get("angles"), float),
+                "sunshine": json_list(rec.get("sunshine"), int),
+                "temperatures": json_list(rec.get("temperatures"), float, nullable=True),
+                "angles": json_list(rec.get("angles"), float),
             }
         )
 
@@ -455,7 +455,7 @@ class RowCollection(Model):
     features: list[RowFeature] = Field(description="The rows, in natural name order.")
 
 
-# -- JSON text columns ------------------------------------------------------------------------------------
+# -- JSON text columns (the one place they are read) ------------------------------------------------------------------------------------
 def _json_value(text: Any) -> Any:
     if not isinstance(text, str):
         return text
@@ -469,7 +469,7 @@ def _finite(value: Any) -> bool:
     return isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
 
 
-def _json_list(text: Any, kind: type, *, nullable: bool = False) -> list[Any] | None:
+def json_list(text: Any, kind: type, *, nullable: bool = False) -> list[Any] | None:
     """A JSON array column as a list of ``kind``; ``None`` when absent or malformed (never a 500)."""
     value = _json_value(text)
     if not isinstance(value, list):

@@ -8,9 +8,9 @@ from pathlib import Path
 import pytest
 from fastapi.testclient import TestClient
 
+from bench.support.logbook_fill import RecordingDaemon
 from capture.control import ControlServer
 from logbook import Logbook
-from tests.hil_mocks.logbook_fill import RecordingDaemon
 from tests.server_support import Env, make_app, make_env
 
 

@@ -12,11 +12,11 @@ from typing import Any
 import uvicorn
 from fastapi import FastAPI
 
+from bench.support.logbook_fill import Filled, fill
 from logbook import Logbook
 from server.app import create_app
 from server.auth import hash_secret
 from server.settings import ServerSettings, Token
-from tests.hil_mocks.logbook_fill import Filled, fill
 
 SECRETS = {"driver": "vm_driver-secret", "office": "vm_office-secret", "admin": "vm_admin-secret"}
 

@@ -14,10 +14,12 @@ from pathlib import Path
 
 import pytest
 
+from bench.support.capture_rig import Row, rig, wait_until
 from capture.control import ControlClient, ControlError
-from capture.daemon import TRANSITIONS, CaptureError, State, StateMachine, TransitionError, band_of, fix_at
+from capture.machine import TRANSITIONS, CaptureError, State, StateMachine, TransitionError
+from capture.position import fix_at
+from capture.recorder import band_of
 from device.gnss import Fix
-from tests.hil_mocks.capture_rig import Row, rig, wait_until
 
 
 # -- pure parts ------------------------------------------------------------------------------------------
@@ -64,7 +66,7 @@ def test_fix_at_interpolates_extrapolates_and_knows_a_loss() -> None:
 
 
 def test_gnss_grade_is_the_best_quality_seen() -> None:
-    from capture.daemon import gnss_grade
+    from logbook.acquisitions import gnss_grade
 
     assert gnss_grade({1, 4, 0}) == "rtk" and gnss_grade({5}) == "rtk" and gnss_grade({2, 1}) == "dgps"
     assert gnss_grade({1}) == "gps" and gnss_grade({0, None, 8}) == "none" and gnss_grade(set()) == "none"

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.hil_mocks.capture_rig import BANDS, small_source, wait_until
+from bench.support.capture_rig import BANDS, small_source, wait_until
 
 ROOT = Path(__file__).resolve().parents[1]
 VINEMAP = Path(sys.executable).with_name("vinemap")
@@ -42,7 +42,7 @@ port = "sim://gnss?speed=3&rate=20&errors=rtk&length=400&heading=35"
 silence_s = 1.0
 reconnect_min_s = 0.05
 [camera]
-url = "sim://sequoia?id=cam&mbps=0.5&source=tests.hil_mocks.capture_rig:small_source&chunk=16384&card={tmp / 'card'}"
+url = "sim://sequoia?id=cam&mbps=0.5&source=bench.support.capture_rig:small_source&chunk=16384&card={tmp / 'card'}"
 timeout_s = 2.0
 [capture]
 socket = "{sock_dir / 'capture.sock'}"

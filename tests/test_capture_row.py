@@ -8,8 +8,8 @@ import math
 
 import pytest
 
+from bench.support.capture_rig import BANDS, Row, percentile, rig
 from sim.gnss_errors import rtk
-from tests.hil_mocks.capture_rig import BANDS, Row, percentile, rig
 
 
 @pytest.mark.slow
@@ -21,7 +21,7 @@ def test_100_m_row_at_half_metre_spacing() -> None:
         r.finish(timeout=120)
         caps, images = r.captures(), r.images()
         acq = r.daemon.status()
-        late = sorted(r.daemon.lateness)
+        late = sorted(r.daemon.recorder.lateness)
         stop = r.events("capture", "stop")
         truth = [r.feed.truth(c["trigger_mono"]) for c in caps]
         logged = [row.along(c["lat"], c["lon"]) for c in caps]

@@ -12,16 +12,16 @@ import numpy as np
 import pytest
 import tifffile
 
+from bench.support.capture_rig import percentile, wait_until
 from capture.daemon import State
 from sim.scenario import Scenario, read_truth, release_camera
 from sim.world import WorldParams, generate_world
-from tests.hil_mocks.capture_rig import percentile, wait_until
 
 
 @pytest.mark.slow
 def test_a_rendered_pass_with_a_stop(tmp_path: Path) -> None:
+    from bench.support.capture_rig import config_for
     from capture.daemon import Daemon
-    from tests.hil_mocks.capture_rig import config_for
 
     generate_world(WorldParams(seed=4, rows=1, length_m=12.0)).save(tmp_path / "world.json")
     scale = 2.0

@@ -14,9 +14,11 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
+from bench.support.logbook_fill import RecordingDaemon, add_acquisition
 from logbook import Logbook
+from logbook.acquisitions import AcquisitionState
+from logbook.times import utc_iso
 from server import files as server_files
-from tests.hil_mocks.logbook_fill import RecordingDaemon, add_acquisition, iso
 from tests.server_support import Env, auth, make_app
 
 pytest_plugins = ("tests.server_fixtures",)
@@ -180,12 +182,12 @@ def test_promote_refuses_open_or_rowless(env: Env) -> None:
     with Logbook(env.logbook_path) as lb:
         recording, _ = lb.submit(
             lambda c: add_acquisition(
-                c, row="5", role="target", state="recording", started=_now(), grade="gps", seconds=0
+                c, row="5", role="target", state=AcquisitionState.RECORDING, started=_now(), grade="gps", seconds=0
             )
         ).result()
         rowless, _ = lb.submit(
             lambda c: add_acquisition(
-                c, row=None, role="target", state="closed", started=_now(), grade="gps", seconds=3
+                c, row=None, role="target", state=AcquisitionState.CLOSED, started=_now(), grade="gps", seconds=3
             )
         ).result()
     with TestClient(make_app(env)) as client:
@@ -543,11 +545,11 @@ def test_recording_acquisition_shows_on_status_when_daemon_is_down(env: Env) -> 
     with Logbook(env.logbook_path) as lb:
         acq, _ = lb.submit(
             lambda c: add_acquisition(
-                c, row="4", role="target", state="recording", started=_now(), grade="rtk", seconds=0
+                c, row="4", role="target", state=AcquisitionState.RECORDING, started=_now(), grade="rtk", seconds=0
             )
         ).result()
         lb.insert(
-            "captures", {"acquisition_id": acq, "seq": 0, "trigger_wall": iso(_now()), "trigger_mono": 1.0}
+            "captures", {"acquisition_id": acq, "seq": 0, "trigger_wall": utc_iso(_now()), "trigger_mono": 1.0}
         ).result()
     with TestClient(make_app(env)) as client:
         s = client.get("/api/v1/status", headers=DRIVER).json()

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.hil_mocks.logbook_fill import RecordingDaemon
+from bench.support.logbook_fill import RecordingDaemon
 from tests.server_support import SECRETS, Env, LiveServer, make_app
 
 pytest_plugins = ("tests.server_fixtures",)

@@ -14,8 +14,8 @@ from pathlib import Path
 import pytest
 from fastapi.testclient import TestClient
 
+from bench.support.capture_rig import Rig, Row, rig, wait_until
 from server.app import create_app
-from tests.hil_mocks.capture_rig import Rig, Row, rig, wait_until
 from tests.server_support import SECRETS, LiveServer, auth, settings
 
 CHROMIUM, CHROMEDRIVER = Path("/usr/bin/chromium"), Path("/usr/bin/chromedriver")

@@ -18,7 +18,7 @@ from schemathesis.specs.openapi.checks import (
     status_code_conformance,
 )
 
-from tests.hil_mocks.logbook_fill import RecordingDaemon
+from bench.support.logbook_fill import RecordingDaemon
 from tests.server_support import Env, auth, make_app
 
 pytest_plugins = ("tests.server_fixtures",)

@@ -10,11 +10,12 @@ from fastapi import APIRouter, Body, Query
 from capture.control import ControlError
 from logbook import LogbookError
 from logbook import api_queries as q
+from logbook.times import utc_iso
 from server.auth import CanControl, CanRead, IsAdmin
 from server.context import Ctx, Reader, control_error
 from server.errors import ERROR_RESPONSES, ApiError, ErrorResponse
 from server.models import Acquisition, AcquisitionPage, ControlReply, PromoteResult, StartRequest
-from server.routers.common import Limit, Offset, Since, Until, id_path, not_found, now_text, utc_text
+from server.routers.common import Limit, Offset, Since, Until, id_path, not_found, utc_text
 
 logger = logging.getLogger(__name__)
 router = APIRouter(prefix="/acquisitions", tags=["acquisitions"], responses=ERROR_RESPONSES)
@@ -94,7 +95,7 @@ def promote(
     try:
         previous = (
             ctx.write()
-            .submit(lambda c: q.promote_reference(c, acquisition_id, now_text()))
+            .submit(lambda c: q.promote_reference(c, acquisition_id, utc_iso()))
             .result(timeout=30)
         )
     except q.PromoteError as err:

@@ -41,10 +41,6 @@ def utc_text(value: dt.datetime | None) -> str | None:
     return value.replace(tzinfo=None).isoformat(timespec="milliseconds")
 
 
-def now_text() -> str:
-    return dt.datetime.now(dt.UTC).isoformat(timespec="milliseconds").replace("+00:00", "Z")
-
-
 def natural_key(name: str) -> list[Any]:
     """Row "2" before "10"; names mixing words and numbers order by each part."""
     return [(0, int(p), "") if p.isdigit() else (1, 0, p) for p in re.split(r"(\d+)", name) if p]

@@ -11,7 +11,6 @@ capture's temperatures. An unreachable daemon is a state shown on the page, not 
 from __future__ import annotations
 
 import datetime as dt
-import json
 import logging
 import shutil
 import sqlite3
@@ -22,11 +21,20 @@ from fastapi import APIRouter
 
 from capture.control import ControlError
 from logbook import api_queries as q
+from logbook.times import utc_iso
 from server.auth import CanSeeStatus
 from server.context import Ctx, Reader, ServerContext
 from server.errors import ERROR_RESPONSES
-from server.models import Acquisition, CameraStatus, DaemonStatus, DiskStatus, GnssStatus, Light, Status
-from server.routers.common import now_text
+from server.models import (
+    Acquisition,
+    CameraStatus,
+    DaemonStatus,
+    DiskStatus,
+    GnssStatus,
+    Light,
+    Status,
+    json_list,
+)
 
 logger = logging.getLogger(__name__)
 router = APIRouter(tags=["status"], responses=ERROR_RESPONSES)
@@ -82,7 +90,7 @@ def get_status(_: CanSeeStatus, ctx: Ctx, conn: Reader) -> Status:
         disk=_disk(ctx),
         captures=captures,
         acquisition=acquisition,
-        server_time=now_text(),
+        server_time=utc_iso(),
         last_acquisition=_latest(conn),
     )
 
@@ -167,7 +175,7 @@ def _camera(reply: _Reply, conn: sqlite3.Connection) -> CameraStatus:
     temps = reply.camera.get("temperatures")
     if not isinstance(temps, list):
         latest = q.latest_capture(conn)
-        temps = _json_list(latest.get("temperatures")) if latest else []
+        temps = (json_list(latest.get("temperatures"), float, nullable=True) if latest else None) or []
     light: Light = "grey" if connected is None else ("green" if connected else "red")
     return CameraStatus(connected=connected, temperatures=[_float(t) for t in temps], light=light)
 
@@ -192,14 +200,6 @@ def _age(wall: Any) -> float | None:
     if t.tzinfo is None:
         t = t.replace(tzinfo=dt.UTC)
     return max(0.0, (dt.datetime.now(dt.UTC) - t).total_seconds())
-
-
-def _json_list(text: Any) -> list[Any]:
-    try:
-        value = json.loads(text) if isinstance(text, str) else None
-    except json.JSONDecodeError:
-        return []
-    return value if isinstance(value, list) else []
 
 
 def _int(v: Any) -> int | None:

@@ -30,6 +30,8 @@ from pyproj import Transformer
 
 from capture.control import ControlError
 from logbook import Logbook
+from logbook.acquisitions import AcquisitionState
+from logbook.times import utc_iso
 
 CRS = "EPSG:32632"
 ORIGIN = (540_000.0, 5_180_000.0)  # UTM 32N, near Yverdon
@@ -53,10 +55,6 @@ class Filled:
     pending_image_id: int  # announced, not downloaded
     job_ids: list[int]
     files: dict[int, Path] = field(default_factory=dict)  # image id -> file
-
-
-def iso(t: dt.datetime) -> str:
-    return t.astimezone(dt.UTC).isoformat(timespec="milliseconds").replace("+00:00", "Z")
 
 
 def along(s: float, offset: float = 0.0) -> tuple[float, float]:
@@ -109,13 +107,13 @@ def add_acquisition(
     *,
     row: str | None,
     role: str,
-    state: str,
+    state: AcquisitionState,
     started: dt.datetime,
     grade: str,
     seconds: float,
 ) -> tuple[int, str]:
     acq_uuid = str(uuid.uuid4())
-    closed = state == "closed"
+    closed = state == AcquisitionState.CLOSED
     acq_id = insert(
         conn,
         "acquisitions",
@@ -128,10 +126,10 @@ def add_acquisition(
             "state": state,
             "gnss_grade": grade,
             "data_dir": acq_uuid,
-            "started_at": iso(started),
+            "started_at": utc_iso(started),
             "started_mono": 1000.0,
-            "stopped_at": iso(started + dt.timedelta(seconds=seconds)) if closed else None,
-            "closed_at": iso(started + dt.timedelta(seconds=seconds + 5)) if closed else None,
+            "stopped_at": utc_iso(started + dt.timedelta(seconds=seconds)) if closed else None,
+            "closed_at": utc_iso(started + dt.timedelta(seconds=seconds + 5)) if closed else None,
         },
     )
     return acq_id, acq_uuid
@@ -159,11 +157,11 @@ def add_capture(
         {
             "acquisition_id": acq_id,
             "seq": seq,
-            "trigger_wall": iso(when),
+            "trigger_wall": utc_iso(when),
             "trigger_mono": 1000.0 + seq * 0.5,
             "trigger_reason": "distance",
             "transaction_id": 100 + seq,
-            "camera_time": iso(when),
+            "camera_time": utc_iso(when),
             "lat": lat,
             "lon": lon,
             "alt": 432.0,
@@ -203,7 +201,7 @@ def add_capture(
                 "bytes_done": size if done else 0,
                 "sha256": sha,
                 "downloaded": int(done),
-                "downloaded_at": iso(when + dt.timedelta(seconds=2)) if done else None,
+                "downloaded_at": utc_iso(when + dt.timedelta(seconds=2)) if done else None,
             },
         )
         ids[band] = image_id
@@ -232,7 +230,7 @@ def add_fixes(
             {
                 "session": f"s{acq_id}",
                 "acquisition_id": acq_id,
-                "utc": iso(t),
+                "utc": utc_iso(t),
                 "lat": lat,
                 "lon": lon,
                 "alt": 432.0,
@@ -245,7 +243,7 @@ def add_fixes(
                 "sigma_lon_m": sigma,
                 "sigma_alt_m": sigma * 2,
                 "recv_mono": 1000.0 + i / rate_hz,
-                "recv_wall": iso(t),
+                "recv_wall": utc_iso(t),
                 "sentences": 4,
             }
         )
@@ -270,10 +268,10 @@ def add_job(
             "message": f"{current}: working" if running else ("done" if state == "done" else "queued"),
             "attempts": 1,
             "worker": "worker-1",
-            "heartbeat_at": iso(created + dt.timedelta(minutes=5)),
-            "created_at": iso(created),
-            "started_at": iso(created + dt.timedelta(seconds=1)),
-            "finished_at": iso(created + dt.timedelta(minutes=6)) if state == "done" else None,
+            "heartbeat_at": utc_iso(created + dt.timedelta(minutes=5)),
+            "created_at": utc_iso(created),
+            "started_at": utc_iso(created + dt.timedelta(seconds=1)),
+            "finished_at": utc_iso(created + dt.timedelta(minutes=6)) if state == "done" else None,
         },
     )
     t = created + dt.timedelta(seconds=1)
@@ -286,8 +284,8 @@ def add_job(
                 "job_id": job_id,
                 "stage": stage,
                 "state": "done" if finished else "running",
-                "started_at": iso(t),
-                "finished_at": iso(t + dt.timedelta(seconds=10 + i)) if finished else None,
+                "started_at": utc_iso(t),
+                "finished_at": utc_iso(t + dt.timedelta(seconds=10 + i)) if finished else None,
                 "seconds": 10.0 + i if finished else None,
                 "output": f"work/{acq_id}/{stage}" if finished else None,
                 "message": "ok" if finished else "working",
@@ -327,11 +325,11 @@ def _fill(
     pending = 0
 
     ref_id, ref_uuid = add_acquisition(
-        conn, row=row, role="reference", state="closed", started=start, grade="rtk", seconds=seconds
+        conn, row=row, role="reference", state=AcquisitionState.CLOSED, started=start, grade="rtk", seconds=seconds
     )
     later = start + dt.timedelta(days=30, hours=1)
     tgt_id, tgt_uuid = add_acquisition(
-        conn, row=row, role="target", state="closed", started=later, grade="gps", seconds=seconds
+        conn, row=row, role="target", state=AcquisitionState.CLOSED, started=later, grade="gps", seconds=seconds
     )
     for acq_id, acq_uuid, t0, quality in ((ref_id, ref_uuid, start, 4), (tgt_id, tgt_uuid, later, 1)):
         add_fixes(conn, acq_id, t0, seconds, speed=speed, quality=quality)
@@ -357,7 +355,7 @@ def _fill(
         conn,
         row="2",
         role="target",
-        state="closed",
+        state=AcquisitionState.CLOSED,
         started=start - dt.timedelta(days=3),
         grade="dgps",
         seconds=20,
@@ -372,7 +370,7 @@ def _fill(
             "origin_x": ORIGIN[0],
             "origin_y": ORIGIN[1],
             "crs": CRS,
-            "created_at": iso(start + dt.timedelta(minutes=10)),
+            "created_at": utc_iso(start + dt.timedelta(minutes=10)),
         },
     )
 
@@ -394,7 +392,7 @@ def _fill(
                     "lon": lon,
                     "height_m": 1.1 + 0.01 * i,
                     "created_acquisition_id": ref_id,
-                    "created_at": iso(start + dt.timedelta(minutes=10)),
+                    "created_at": utc_iso(start + dt.timedelta(minutes=10)),
                     "status": "active",
                 },
             )
@@ -535,7 +533,7 @@ class RecordingDaemon:
             started = dt.datetime.now(dt.UTC)
             acq_id, acq_uuid = self.lb.submit(
                 lambda conn: add_acquisition(
-                    conn, row=row, role=role, state="recording", started=started, grade="rtk", seconds=0
+                    conn, row=row, role=role, state=AcquisitionState.RECORDING, started=started, grade="rtk", seconds=0
                 )
             ).result()
             self.state, self.acquisition_id, self.row, self.role, self.captures = (
@@ -559,10 +557,10 @@ class RecordingDaemon:
         if thread is not None:
             thread.join()
         with self._lock:
-            now = iso(dt.datetime.now(dt.UTC))
+            now = utc_iso()
             assert self.acquisition_id is not None
             self.lb.update(
-                "acquisitions", self.acquisition_id, {"state": "closed", "stopped_at": now, "closed_at": now}
+                "acquisitions", self.acquisition_id, {"state": AcquisitionState.CLOSED, "stopped_at": now, "closed_at": now}
             )
             self.lb.flush()
             self.state = "idle"

@@ -1,0 +1,1 @@
+"""What the benchmarks share with the tests: a capture rig on the virtual devices, a filled logbook."""
