@@ -11,7 +11,6 @@ camera, reopens it after a loss with back-off, restores its settings, and report
 from __future__ import annotations
 
 import contextlib
-import datetime as dt
 import logging
 import threading
 import time
@@ -21,6 +20,7 @@ from dataclasses import dataclass
 from device import ptp
 from device.errors import DeviceDisconnected, DeviceError, DeviceNotFound
 from device.sequoia import Sequoia
+from logbook.times import utc_iso
 
 logger = logging.getLogger(__name__)
 
@@ -115,10 +115,6 @@ class CameraGap:
         return self.end_mono - self.start_mono
 
 
-def wall_now() -> str:
-    return dt.datetime.now(dt.UTC).isoformat(timespec="milliseconds").replace("+00:00", "Z")
-
-
 Opener = Callable[[], Sequoia]
 
 
@@ -178,7 +174,7 @@ class CameraLink:
                 return
             self._connected.clear()
             self.last_error = str(err)
-            self._lost_at = (time.monotonic(), wall_now(), str(err))
+            self._lost_at = (time.monotonic(), utc_iso(), str(err))
             logger.warning("camera lost: %s", err)
             self._cond.notify_all()
 
@@ -222,7 +218,7 @@ class CameraLink:
             gap = None
             if self._lost_at is not None:
                 start_mono, start_wall, reason = self._lost_at
-                gap = CameraGap(reason, start_mono, start_wall, time.monotonic(), wall_now(), attempts)
+                gap = CameraGap(reason, start_mono, start_wall, time.monotonic(), utc_iso(), attempts)
                 self.gaps.append(gap)
                 self._lost_at = None
                 logger.info("camera back after %.2f s (%d attempts)", gap.duration_s, attempts)

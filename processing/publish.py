@@ -13,7 +13,6 @@ Files (``publish/``): ``stocks.geojson`` (WGS84), ``stocks.csv`` and the report 
 from __future__ import annotations
 
 import csv
-import datetime as dt
 import json
 import logging
 import sqlite3
@@ -23,6 +22,7 @@ from typing import Any
 import numpy as np
 
 from logbook import Logbook
+from logbook.times import utc_iso
 from processing.context import MissingInput, StageContext
 from processing.geo import WGS84, read_geo, transform
 from processing.ingest import Plan
@@ -52,7 +52,7 @@ def _load(path: Path) -> Any:
 
 
 def _write(conn: sqlite3.Connection, plan: Plan, result: dict, reflectance: dict, crs: Any) -> None:
-    now = dt.datetime.now(dt.UTC).isoformat(timespec="seconds")
+    now = utc_iso()
     acq = plan.acquisition_id
     had = map_ids(conn, acq)  # before its observations are replaced
     conn.execute("DELETE FROM stock_observations WHERE acquisition_id=?", (acq,))

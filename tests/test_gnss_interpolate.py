@@ -7,6 +7,7 @@ import datetime as dt
 import pytest
 
 from device.gnss import Fix, interpolate
+from logbook.times import utc_iso
 
 T0 = dt.datetime(2026, 5, 4, 10, 0, tzinfo=dt.UTC)
 
@@ -14,7 +15,7 @@ T0 = dt.datetime(2026, 5, 4, 10, 0, tzinfo=dt.UTC)
 def fix(mono: float, lat: float | None, lon: float | None, quality: int = 4, sigma: float = 0.02) -> Fix:
     when = T0 + dt.timedelta(seconds=mono)
     return Fix(
-        utc=when.isoformat(timespec="milliseconds").replace("+00:00", "Z"), time=when, lat=lat, lon=lon,
+        utc=utc_iso(when), time=when, lat=lat, lon=lon,
         alt=400.0 + mono, quality=quality, sats=12, hdop=0.8, speed_mps=1.2, course_deg=35.0,
         sigma_lat_m=sigma, sigma_lon_m=sigma, sigma_alt_m=2 * sigma, recv_mono=mono, recv_wall="",
         sentences=4, tod_us=36_000_000_000 + int(mono * 1e6),

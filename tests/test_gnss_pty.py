@@ -12,6 +12,7 @@ import pytest
 from device.gnss import Fix, Gap, GnssError, GnssReceiver
 from logbook.db import Logbook, connect
 from logbook.gnss import FixLogger, fixes, gaps, stats
+from logbook.times import utc_iso
 from sim.gnss import PtyReceiver, VirtualReceiver
 from sim.gnss_errors import metric
 
@@ -171,7 +172,7 @@ def test_socket_url_reconnects_when_the_server_comes_back() -> None:
                 while len(got) < target and not stop.is_set():  # stream, as a bridge does, at 20 Hz
                     epoch = rx_sim.epoch(k)
                     conn.sendall(epoch.data)
-                    sent.append(epoch.time.isoformat(timespec="milliseconds").replace("+00:00", "Z"))
+                    sent.append(utc_iso(epoch.time))
                     k += 1
                     stop.wait(0.05)
         server.close()

@@ -208,14 +208,14 @@ def download(
 @click.option("--json", "as_json", is_flag=True, help="One JSON object per reading.")
 def sunshine(camera_url: str | None, count: int, interval: float, as_json: bool) -> None:
     """Read the sunshine sensor (raw u32 per channel), with temperatures and status."""
-    from datetime import UTC, datetime
+    from logbook.times import utc_iso
 
     with _open(camera_url) as cam:
         for i in range(count):
             if i and interval:
                 time.sleep(interval)  # the user asked for a pace
             values = cam.sunshine()
-            stamp = datetime.now(UTC).isoformat(timespec="milliseconds")
+            stamp = utc_iso()
             if as_json:
                 click.echo(
                     json.dumps(
