@@ -28,6 +28,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench.support.capture_rig import Row, percentile, rig, sized_source  # noqa: E402
+from capture.machine import State  # noqa: E402
 
 
 def main() -> None:
@@ -60,7 +61,7 @@ def main() -> None:
         files_during = d.downloader.stats.files
         bytes_during = d.downloader.stats.bytes
         d.stop_recording()
-        if d.sm.state.value == "finishing":  # the files still on the camera are not this bench's business
+        if d.sm.state == State.FINISHING:  # the files still on the camera are not this bench's business
             d.stop_recording(force=True)
         caps = r.captures()
         lat = [x * 1e3 for x in d.recorder.latencies]

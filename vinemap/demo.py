@@ -200,6 +200,7 @@ sha256 = "{hashlib.sha256(token.encode()).hexdigest()}"
 # -- capture ----------------------------------------------------------------------------------------------
 def _record_pass(scenario: Any, kind: str, out: Path, env: dict[str, str], progress: bool, say: Say) -> None:
     from capture.control import ControlClient, ControlError
+    from capture.machine import State
 
     log = (out / f"capture-{kind}.log").open("w")
     daemon = subprocess.Popen([sys.executable, "-m", "vinemap", "-v", "capture", "run"], env=env,
@@ -218,7 +219,7 @@ def _record_pass(scenario: Any, kind: str, out: Path, env: dict[str, str], progr
                 bar(acq.get("captures", 0), status.get("status", ""))
                 time.sleep(0.5)  # a display refresh, not a wait for an event
         client.request("stop", wait_s=300.0)
-        _wait(lambda: (client.status().get("state") == "idle"), 300.0, "the daemon did not close the acquisition", daemon)
+        _wait(lambda: (client.status().get("state") == State.IDLE), 300.0, "the daemon did not close the acquisition", daemon)
         status = client.status()
         say(f"  {kind}: {(status.get('last_acquisition') or status.get('acquisition') or {}).get('captures', '?')} captures recorded")
     except ControlError as err:

@@ -11,6 +11,7 @@ import uuid as uuidlib
 from pathlib import Path
 
 from logbook import Logbook, jobs
+from logbook.acquisitions import AcquisitionState
 
 
 def record_pass(book: Logbook, pass_dir: Path, data_dir: Path, *, row: str | None = "1", role: str = "target") -> int:
@@ -18,7 +19,7 @@ def record_pass(book: Logbook, pass_dir: Path, data_dir: Path, *, row: str | Non
     captures = json.loads((pass_dir / "captures.json").read_text())
     uid = str(uuidlib.uuid4())
     acq_id = book.insert("acquisitions", {
-        "uuid": uid, "row": row, "role": role, "state": "closed", "data_dir": uid,
+        "uuid": uid, "row": row, "role": role, "state": AcquisitionState.CLOSED, "data_dir": uid,
         "started_at": captures[0]["time"], "stopped_at": captures[-1]["time"], "closed_at": jobs.now_iso(),
     }).result()
     (data_dir / uid).mkdir(parents=True, exist_ok=True)

@@ -102,15 +102,17 @@ def start(row: str | None, role: str | None, resume: bool, acquisition_id: int |
 @click.option("--force", is_flag=True, help="While finishing: stop waiting for downloads (acquisition interrupted).")
 def stop(wait_s: float | None, force: bool) -> None:
     """Stop recording the current row; it closes once every file is downloaded and checked."""
+    from capture.machine import State
+
     client = _client()
     reply = _request(client.request, "stop", force=force)
     click.echo(f"state: {reply.get('state')}")
-    if wait_s is None or reply.get("state") == "idle":
+    if wait_s is None or reply.get("state") == State.IDLE:
         return
     deadline = time.monotonic() + wait_s
     while time.monotonic() < deadline:
         st = _request(client.status)
-        if st["state"] != "finishing":
+        if st["state"] != State.FINISHING:
             click.echo(f"state: {st['state']} {st.get('message', '')}".rstrip())
             return
         time.sleep(0.5)  # the daemon's state: polled over the socket
