@@ -148,7 +148,7 @@ def test_clock_off_from_gnss_is_red() -> None:
 
 
 def test_devices_held_by_a_running_capture_daemon_are_judged_from_its_status(field: Path) -> None:
-    from tests.hil_mocks.capture_rig import rig
+    from bench.support.capture_rig import rig
 
     with rig() as r:
         r.db().close()  # the daemon's queued fixes are committed
