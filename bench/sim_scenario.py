@@ -37,9 +37,12 @@ def main() -> None:
 
     from device.gnss import Fix, GnssReceiver, interpolate
     from device.sequoia import Sequoia
-    from sim.scenario import Scenario, read_truth, release_camera
+    from sim.scenario import Scenario, read_truth
+    from sim.scenario_camera import release_camera
     from sim.world import WorldParams, generate_world
+    from vinemap.devices import register_virtual_devices
 
+    register_virtual_devices()
     work = Path(tempfile.mkdtemp(prefix="bench-scenario-"))
     generate_world(WorldParams(seed=1, length_m=args.length)).save(work / "world.json")
     # the tractor 8 simulated seconds into its drive: in the row, moving

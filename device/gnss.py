@@ -23,6 +23,7 @@ from typing import Any
 
 import serial
 
+from device import schemes
 from device.nmea import COUNT_KINDS, PARTITION, Engine, Fix, NmeaParser, parse_lines, wall_now
 
 __all__ = [
@@ -31,10 +32,6 @@ __all__ = [
 ]  # fmt: skip
 
 logger = logging.getLogger(__name__)
-
-# "sim://gnss?..." resolves to sim/protocol_sim.py by name only: the device room imports nothing of ours.
-if "sim" not in serial.protocol_handler_packages:
-    serial.protocol_handler_packages.append("sim")
 
 
 class GnssError(Exception):
@@ -279,7 +276,8 @@ class GnssReceiver:
         self._connected.clear()
 
     def _open(self) -> None:
-        port = serial.serial_for_url(self.url, baudrate=self.baudrate, timeout=self.read_timeout_s)
+        # registered schemes (the virtual receiver's sim://) first, then pyserial's own URLs and paths
+        port = schemes.serial_for_url(self.url, baudrate=self.baudrate, timeout=self.read_timeout_s)
         self._port = port
         self.connected_mono = time.monotonic()
         self._connected.set()

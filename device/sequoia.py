@@ -3,8 +3,9 @@
 ``Sequoia.open(url)`` picks the backend by URL, as pyserial does:
 
 - ``usb://19cf:5039`` or ``usb://19cf:5039/SERIAL``: a real camera through pyusb's default (libusb) backend;
-- ``sim://sequoia?latency=0&mbps=0&...``: the virtual Sequoia, a pyusb backend shipped in ``sim.sequoia``,
-  imported lazily by name so that the driver room imports nothing of ours.
+- any scheme registered in ``device.schemes`` for cameras: ``sim://sequoia?latency=0&mbps=0&...``, the
+  virtual Sequoia (a pyusb backend shipped in ``sim.sequoia``, registered by the shell, ``vinemap.devices``,
+  so that the driver room imports nothing of ours).
 
 Driver options may be appended to either as query parameters: ``timeout`` (seconds per USB transfer) and
 ``chunk`` (GetPartialObject bytes per transaction). The same code drives both devices.
@@ -13,7 +14,6 @@ Driver options may be appended to either as query parameters: ``timeout`` (secon
 from __future__ import annotations
 
 import hashlib
-import importlib
 import logging
 import math
 import os
@@ -27,7 +27,7 @@ from urllib.parse import parse_qsl, urlencode, urlsplit
 
 import usb.core
 
-from device import ptp
+from device import ptp, schemes
 from device.errors import (
     CameraBusy,
     DeviceDisconnected,
@@ -209,25 +209,15 @@ class Sequoia:
                 )
             vendor, product, serial = _usb_ids(url)
             transport = PtpUsb.open(vendor, product, serial, timeout_s=timeout, read_size=read_size)
-        elif scheme == "sim":
-            backend = cls._sim_backend(url, rest)
+        else:  # a registered scheme (the virtual Sequoia's sim://) gives the pyusb backend
+            parts = urlsplit(url)
+            backend = schemes.open_url(
+                "camera", f"{parts.scheme}://{parts.netloc}{parts.path}?{urlencode(rest)}", "camera URL"
+            )
             transport = PtpUsb.open(
                 SEQUOIA_VENDOR, SEQUOIA_PRODUCT, backend=backend, timeout_s=timeout, read_size=read_size
             )
-        else:
-            raise ValueError(f"camera URL {url!r}: scheme must be usb:// or sim://")
         return cls(transport, chunk_size=chunk)
-
-    @staticmethod
-    def _sim_backend(url: str, query: dict[str, str]) -> Any:
-        try:
-            module = importlib.import_module("sim.sequoia")
-        except ImportError as err:
-            raise DeviceNotFound(
-                f"virtual Sequoia unavailable ({err}); {url!r} needs the sim package"
-            ) from err
-        parts = urlsplit(url)
-        return module.backend_from_url(f"sim://{parts.netloc}{parts.path}?{urlencode(query)}")
 
     def close(self) -> None:
         """Close the session and release the camera. Safe to call twice."""

@@ -4,6 +4,10 @@ from pathlib import Path
 
 import pytest
 
+from vinemap.devices import register_virtual_devices
+
+register_virtual_devices()  # sim:// URLs open the virtual devices, as under the CLI
+
 FIXTURES = Path(__file__).resolve().parents[2] / "shared" / "fixtures"
 
 

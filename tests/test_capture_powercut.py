@@ -42,7 +42,7 @@ port = "sim://gnss?speed=3&rate=20&errors=rtk&length=400&heading=35"
 silence_s = 1.0
 reconnect_min_s = 0.05
 [camera]
-url = "sim://sequoia?id=cam&mbps=0.5&source=bench.support.capture_rig:small_source&chunk=16384&card={tmp / 'card'}"
+url = "sim://sequoia?id=cam&mbps=0.5&source=small&chunk=16384&card={tmp / 'card'}"
 timeout_s = 2.0
 [capture]
 socket = "{sock_dir / 'capture.sock'}"

@@ -14,7 +14,8 @@ import tifffile
 
 from bench.support.capture_rig import percentile, wait_until
 from capture.daemon import State
-from sim.scenario import Scenario, read_truth, release_camera
+from sim.scenario import Scenario, read_truth
+from sim.scenario_camera import release_camera
 from sim.world import WorldParams, generate_world
 
 

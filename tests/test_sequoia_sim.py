@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import io
 import re
+import sys
 import time
 from datetime import UTC, datetime
 from pathlib import Path
@@ -286,16 +287,26 @@ def test_urls() -> None:
     with Sequoia.open("sim://sequoia?id=urltest") as cam:
         assert len(cam.object_handles()) == 8  # 3 folders + 5 files from the first open
     assert simseq.lookup("urltest") is keep
-    src = "tests.hil_mocks.sequoia:missing_band_source"
     with pytest.raises(ValueError, match="unknown parameters"):
         Sequoia.open("sim://sequoia?latencyy=1")
     with pytest.raises(ValueError):
         Sequoia.open("sim://sequoia?latency=abc")
     with pytest.raises(ValueError, match="scheme"):
         Sequoia.open("ftp://camera")
-    with pytest.raises(ValueError, match="module:callable"):
+    with pytest.raises(ValueError, match="unknown image source 'nocolon'"):
         Sequoia.open("sim://sequoia?source=nocolon")
-    assert callable(simseq._load_callable(src))
+    with Sequoia.open("sim://sequoia?source=small") as cam:
+        assert [o.compressed_size for o in cam.capture(timeout=2).objects] == [48_000] + [24_000] * 4
+
+
+def test_a_url_naming_code_is_refused() -> None:
+    """A URL (from a configuration file) names image sources by their registered name, never code to import."""
+    assert "this" not in sys.modules  # the standard library's Zen module, imported by nothing
+    for src in ("tests.hil_mocks.sequoia:missing_band_source", "this:s", "sim.sequoia.sources"):
+        with pytest.raises(ValueError, match="names code to import") as err:
+            Sequoia.open(f"sim://sequoia?source={src}")
+        assert "generated, small" in str(err.value)
+    assert "this" not in sys.modules
 
 
 def test_usb_urls() -> None:

@@ -22,16 +22,8 @@ from device.sequoia import Sequoia
 from sim.metadata import read_exif_gps, read_xmp
 from sim.protocol_sim import receiver_from_url
 from sim.render import Pose
-from sim.scenario import (
-    EPOCH_LEAD_S,
-    Scenario,
-    ScenarioCamera,
-    ScenarioError,
-    make_camera,
-    read_truth,
-    release_camera,
-    write_calibration,
-)
+from sim.scenario import EPOCH_LEAD_S, Scenario, ScenarioError, read_truth, write_calibration
+from sim.scenario_camera import ScenarioCamera, make_camera, release_camera
 from sim.sequoia import VirtualSequoia
 from sim.world import WorldParams, generate_world
 
@@ -118,7 +110,7 @@ def test_bad_scenarios_are_refused_clearly(world_dir: Path, tmp_path: Path) -> N
     with pytest.raises(ValueError, match="no scenario"):
         Sequoia.open("sim://sequoia?scenario=/nonexistent/scenario.json")
     with pytest.raises(ValueError, match="exclusive"):
-        Sequoia.open(f"sim://sequoia?scenario={tmp_path / 'scenario.json'}&source=sim.sequoia:default_image_source")
+        Sequoia.open(f"sim://sequoia?scenario={tmp_path / 'scenario.json'}&source=generated")
 
 
 def test_calibration_file_is_the_cameras(world_dir: Path, tmp_path: Path) -> None:

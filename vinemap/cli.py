@@ -9,6 +9,8 @@ import sys
 
 import click
 
+from vinemap.devices import register_virtual_devices
+
 # name -> (module under vinemap.commands, attribute, one-line help shown by `vinemap --help`)
 COMMANDS: dict[str, tuple[str, str, str]] = {
     "config": ("config", "config", "Show the effective configuration."),
@@ -60,6 +62,7 @@ def main(verbose: int) -> None:
     """vinemap: vine-by-vine mapping with a Parrot Sequoia, GNSS and a post-run worker."""
     level = logging.WARNING - 10 * verbose
     logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s", stream=sys.stderr)
+    register_virtual_devices()
 
 
 if __name__ == "__main__":

@@ -31,20 +31,10 @@ from device.settings import CameraSettings, GnssSettings
 from sim import nmea
 from sim.gnss import SerialPty
 from sim.gnss_errors import EARTH_RADIUS_M, ErrorModel
+from sim.sequoia import small_source
 
 ORIGIN = (46.78, 6.64, 435.0)
 BANDS = ("RGB", "GRE", "RED", "REG", "NIR")
-
-
-def small_source(seq: int, when: dt.datetime) -> dict[str, bytes]:
-    """Camera files of realistic shape but small (RGB 48 kB, bands 24 kB), distinct per capture and band."""
-    out = {}
-    for i, band in enumerate(BANDS):
-        size = 48_000 if band == "RGB" else 24_000
-        head = b"\xff\xd8\xff\xe0" if band == "RGB" else b"II*\x00"
-        pattern = bytes((seq * 31 + i * 7 + k) % 251 for k in range(251))
-        out[band] = (head + seq.to_bytes(4, "little") + pattern * (size // 251 + 1))[:size]
-    return out
 
 
 def sized_source(rgb_bytes: int, band_bytes: int, *, distinct: bool = True) -> Callable[[int, dt.datetime], dict[str, bytes]]:
