@@ -8,6 +8,7 @@ Any pyusb backend works (``backend=``), the libusb one by default, the virtual S
 Recovery: a stall clears the halted pipes (PTP GetDeviceStatus + ClearFeature) and raises
 ``DeviceStalled``; ``reset()`` sends the PTP Device Reset class request and reopens the session;
 ``reopen()`` waits for an unplugged device to come back (same serial number) and claims it again.
+Finding the device is in ``device.usb_find``, the event reader in ``device.usb_events``.
 """
 
 from __future__ import annotations
@@ -40,12 +41,20 @@ from device.errors import (
     StoreFull,
     Unsupported,
 )
+from device.usb_events import EventReader
+from device.usb_find import (
+    PTP_INTERFACE_CLASS,
+    PTP_INTERFACE_PROTOCOL,
+    PTP_INTERFACE_SUBCLASS,
+    Endpoints,
+    errno_of,
+    find_device,
+    find_devices,
+    ptp_endpoints,
+    serial_of,
+)
 
 logger = logging.getLogger(__name__)
-
-PTP_INTERFACE_CLASS = 6  # still image
-PTP_INTERFACE_SUBCLASS = 1
-PTP_INTERFACE_PROTOCOL = 1
 
 # PTP USB class requests (bmRequestType 0x21 out / 0xA1 in, to the interface)
 REQ_CANCEL = 0x64
@@ -55,22 +64,8 @@ REQ_GET_DEVICE_STATUS = 0x67
 
 DEFAULT_READ_SIZE = (1 << 20) + 512
 _STALE_LIMIT = 8
-_EVENT_POLL_MS = 200
 
 Sink = Callable[[memoryview], None]
-
-
-@dataclass(frozen=True)
-class Endpoints:
-    """The still-image interface and its endpoints, as read from the descriptors."""
-
-    interface: int
-    bulk_in: int
-    bulk_out: int
-    interrupt_in: int | None
-    in_packet: int
-    out_packet: int
-    event_packet: int
 
 
 @dataclass(frozen=True)
@@ -100,95 +95,6 @@ def raise_for_response(resp: Response) -> None:
     raise OperationFailed(what, code=resp.code)
 
 
-# -- finding the device ----------------------------------------------------------------------------------
-
-
-def _is_ptp_interface(intf: Any) -> bool:
-    return bool(intf.bInterfaceClass == PTP_INTERFACE_CLASS)
-
-
-def _has_ptp_interface(dev: usb.core.Device) -> bool:
-    try:
-        return any(_is_ptp_interface(intf) for cfg in dev for intf in cfg)
-    except (usb.core.USBError, NotImplementedError, ValueError):
-        return False
-
-
-def _serial_of(dev: usb.core.Device) -> str | None:
-    try:
-        return usb.util.get_string(dev, dev.iSerialNumber) if dev.iSerialNumber else None
-    except (usb.core.USBError, ValueError, NotImplementedError) as err:
-        logger.debug("cannot read serial number of %04x:%04x: %s", dev.idVendor, dev.idProduct, err)
-        return None
-
-
-def find_devices(
-    vendor: int | None = None, product: int | None = None, serial: str | None = None, backend: Any = None
-) -> list[usb.core.Device]:
-    """Devices with a still-image (class 6) interface, optionally of one vendor/product/serial."""
-
-    def match(dev: usb.core.Device) -> bool:
-        if vendor is not None and dev.idVendor != vendor:
-            return False
-        if product is not None and dev.idProduct != product:
-            return False
-        if not _has_ptp_interface(dev):
-            return False
-        return serial is None or _serial_of(dev) == serial
-
-    try:
-        found = usb.core.find(find_all=True, backend=backend, custom_match=match)
-        return list(found) if found is not None else []
-    except usb.core.NoBackendError as err:
-        raise DeviceNotFound(f"no USB backend available (is libusb-1.0 installed?): {err}") from err
-    except usb.core.USBError as err:
-        raise DeviceNotFound(f"USB enumeration failed: {err}") from err
-
-
-def find_device(
-    vendor: int | None = None, product: int | None = None, serial: str | None = None, backend: Any = None
-) -> usb.core.Device:
-    devices = find_devices(vendor, product, serial, backend)
-    if not devices:
-        ident = f"{vendor or 0:04x}:{product or 0:04x}" if vendor or product else "any PTP device"
-        raise DeviceNotFound(f"no USB device {ident}{f' with serial {serial}' if serial else ''}")
-    if len(devices) > 1:
-        logger.warning(
-            "%d matching PTP devices, using the first (give a serial number to choose)", len(devices)
-        )
-    return devices[0]
-
-
-def ptp_endpoints(dev: usb.core.Device) -> Endpoints:
-    """The class-6 interface of the active configuration and its bulk/interrupt endpoints."""
-    cfg = dev.get_active_configuration()
-    for intf in cfg:
-        if not _is_ptp_interface(intf):
-            continue
-        bulk_in = bulk_out = intr = None
-        for ep in intf:
-            kind = usb.util.endpoint_type(ep.bmAttributes)
-            inward = usb.util.endpoint_direction(ep.bEndpointAddress) == usb.util.ENDPOINT_IN
-            if kind == usb.util.ENDPOINT_TYPE_BULK and inward and bulk_in is None:
-                bulk_in = ep
-            elif kind == usb.util.ENDPOINT_TYPE_BULK and not inward and bulk_out is None:
-                bulk_out = ep
-            elif kind == usb.util.ENDPOINT_TYPE_INTR and inward and intr is None:
-                intr = ep
-        if bulk_in is None or bulk_out is None:
-            raise DeviceError(f"still-image interface {intf.bInterfaceNumber} lacks bulk endpoints")
-        return Endpoints(
-            interface=intf.bInterfaceNumber,
-            bulk_in=bulk_in.bEndpointAddress,
-            bulk_out=bulk_out.bEndpointAddress,
-            interrupt_in=None if intr is None else intr.bEndpointAddress,
-            in_packet=int(bulk_in.wMaxPacketSize) or 512,
-            out_packet=int(bulk_out.wMaxPacketSize) or 512,
-            event_packet=64 if intr is None else int(intr.wMaxPacketSize) or 64,
-        )
-    raise DeviceNotFound("device has no still-image (class 6) interface")
-
-
 # -- the transport ---------------------------------------------------------------------------------------
 
 
@@ -197,12 +103,6 @@ class _Stall(Exception):
         super().__init__(f"endpoint 0x{endpoint:02X} stalled")
         self.endpoint = endpoint
 
-
-def _errno_of(err: usb.core.USBError) -> int | None:
-    code = getattr(err, "backend_error_code", None)
-    if err.errno is not None:
-        return int(err.errno)
-    return {-4: errno.ENODEV, -9: errno.EPIPE, -1: errno.EIO, -7: errno.ETIMEDOUT}.get(code or 0)
 
 
 class PtpUsb:
@@ -227,7 +127,7 @@ class PtpUsb:
         self._serial = serial
         self._lock = threading.RLock()
         self._events: queue.Queue[ptp.Event | None] = queue.Queue()
-        self._reader: _EventReader | None = None
+        self._reader: EventReader | None = None
         self._leftover = b""
         self._tid = 0
         self.session_id: int | None = None
@@ -237,7 +137,7 @@ class PtpUsb:
         self._dev = device
         self._attach(device)
         if self._serial is None:
-            self._serial = _serial_of(device)
+            self._serial = serial_of(device)
 
     @classmethod
     def open(
@@ -279,7 +179,7 @@ class PtpUsb:
         self._connected = True
         self._events = queue.Queue()
         if self.endpoints.interrupt_in is not None:
-            self._reader = _EventReader(self, dev, self.endpoints)
+            self._reader = EventReader(dev, self.endpoints, self._events, self._lost)
             self._reader.start()
 
     def _detach(self) -> None:
@@ -518,7 +418,7 @@ class PtpUsb:
         except usb.core.USBTimeoutError as err:
             raise DeviceTimeout(f"USB endpoint 0x{endpoint:02X}: no answer within {timeout_ms} ms") from err
         except usb.core.USBError as err:
-            code = _errno_of(err)
+            code = errno_of(err)
             if code == errno.EPIPE:
                 raise _Stall(endpoint) from err
             if code in (errno.ENODEV, errno.EIO, errno.ENOENT, errno.ESHUTDOWN):
@@ -572,9 +472,9 @@ class PtpUsb:
             except usb.core.USBTimeoutError:
                 break
             except usb.core.USBError as err:
-                if _errno_of(err) == errno.ETIMEDOUT:
+                if errno_of(err) == errno.ETIMEDOUT:
                     break
-                if _errno_of(err) in (errno.ENODEV, errno.EIO):
+                if errno_of(err) in (errno.ENODEV, errno.EIO):
                     self._lost()
                 break
             dropped += n
@@ -588,7 +488,7 @@ class PtpUsb:
             try:
                 self._dev.ctrl_transfer(0x21, REQ_DEVICE_RESET, 0, self.endpoints.interface, None, 1000)
             except usb.core.USBError as err:
-                if _errno_of(err) in (errno.ENODEV, errno.EIO):
+                if errno_of(err) in (errno.ENODEV, errno.EIO):
                     self._lost()
                     raise DeviceDisconnected(f"device gone during reset: {err}") from err
                 raise DeviceError(f"Device Reset request failed: {err}") from err
@@ -656,67 +556,7 @@ class PtpUsb:
             out.append(ev)
 
 
-class _EventReader(threading.Thread):
-    """Reads the interrupt endpoint into the transport's queue until stopped or the device is gone."""
-
-    def __init__(self, owner: PtpUsb, dev: usb.core.Device, eps: Endpoints) -> None:
-        super().__init__(name=f"ptp-events-{eps.interrupt_in:02x}", daemon=True)
-        self._owner = owner
-        self._dev = dev
-        self._ep = eps.interrupt_in
-        self._queue = owner._events
-        self._stop_event = threading.Event()
-        self._buf = array.array("B", bytes(max(64, eps.event_packet)))
-        self.bad = 0
-
-    def stop(self) -> None:
-        self._stop_event.set()
-
-    def run(self) -> None:
-        pending = b""
-        while not self._stop_event.is_set():
-            try:
-                n = self._dev.read(self._ep, self._buf, _EVENT_POLL_MS)
-            except usb.core.USBTimeoutError:
-                continue
-            except usb.core.USBError as err:
-                code = _errno_of(err)
-                if code == errno.ETIMEDOUT:
-                    continue
-                if code == errno.EPIPE:
-                    with contextlib.suppress(usb.core.USBError):
-                        self._dev.clear_halt(self._ep)
-                    continue
-                if self._stop_event.is_set():
-                    return
-                if code in (errno.ENODEV, errno.EIO, errno.ENOENT, errno.ESHUTDOWN):
-                    self._owner._lost()
-                    self._queue.put(None)
-                    return
-                logger.warning("event endpoint error: %s", err)
-                self._stop_event.wait(0.1)
-                continue
-            except (ValueError, AttributeError) as err:  # resources disposed under us during close
-                logger.debug("event reader ends: %s", err)
-                return
-            pending += bytes(self._buf[:n])
-            while len(pending) >= 4:
-                length = struct.unpack_from("<I", pending)[0]
-                if length < ptp.HEADER_SIZE or length > 64:
-                    self.bad += 1
-                    logger.warning("dropping %d bytes of garbage on the event endpoint", len(pending))
-                    pending = b""
-                    break
-                if len(pending) < length:
-                    break
-                raw, pending = pending[:length], pending[length:]
-                try:
-                    ev = ptp.Event.decode(raw)
-                except ProtocolError as err:
-                    self.bad += 1
-                    logger.warning("bad event container: %s", err)
-                    continue
-                logger.debug(
-                    "event %s tid=%d params=%s", ptp.code_name(ev.code), ev.transaction_id, ev.params
-                )
-                self._queue.put(ev)
+__all__ = [
+    "DEFAULT_READ_SIZE", "PTP_INTERFACE_CLASS", "PTP_INTERFACE_PROTOCOL", "PTP_INTERFACE_SUBCLASS", "Endpoints",
+    "PtpUsb", "Response", "find_device", "find_devices", "ptp_endpoints", "raise_for_response",
+]  # fmt: skip

@@ -224,7 +224,8 @@ def plan_drive(world: World, row_name: str, params: DriveParams | None = None) -
     # the path along the row with steering wander (frequencies in cycles per metre)
     wf = rng.uniform(1 / 25, 1 / 6, 3)
     wp = rng.uniform(0, 2 * math.pi, 3)
-    wander: np.ndarray = p.wander_m * sum(np.sin(2 * math.pi * f * s_arr + ph) for f, ph in zip(wf, wp, strict=True)) / 2
+    # sum() of arrays is an array (typed as a number): asarray tells the type checker, copies nothing
+    wander = np.asarray(p.wander_m * sum(np.sin(2 * math.pi * f * s_arr + ph) for f, ph in zip(wf, wp, strict=True)) / 2)
     along = s_arr - p.lead_in_m
     if p.reverse:
         along = length - along
@@ -233,8 +234,8 @@ def plan_drive(world: World, row_name: str, params: DriveParams | None = None) -
     lateral = p.side * (p.distance_m + wander)
     xy = row.start[None] + along[:, None] * u[None] + lateral[:, None] * n[None]
     # heading from the path's shape (not from motion, which is undefined at standstill)
-    dlat: np.ndarray = p.side * p.wander_m * sum(2 * math.pi * f * np.cos(2 * math.pi * f * s_arr + ph)
-                                     for f, ph in zip(wf, wp, strict=True)) / 2
+    dlat = np.asarray(p.side * p.wander_m * sum(2 * math.pi * f * np.cos(2 * math.pi * f * s_arr + ph)
+                                                for f, ph in zip(wf, wp, strict=True)) / 2)
     sign = -1.0 if p.reverse else 1.0
     fwd2 = sign * u[None] + dlat[:, None] * n[None]
     fwd2 /= np.linalg.norm(fwd2, axis=1, keepdims=True)

@@ -6,6 +6,7 @@ from __future__ import annotations
 import logging
 import struct
 import time
+from collections.abc import Sequence
 from dataclasses import replace
 from typing import Any
 
@@ -263,32 +264,20 @@ class PtpOperations(CameraState):
     def _op_gps(self, tid: int, p: list[int], data: bytes | None) -> Any:
         return R.OK, (), ptp.pack_array("i", ptp.encode_gps(*self.position))
 
+    def _imu_answer(self, p: list[int], values: Sequence[int]) -> Any:
+        return (R.OK, (), ptp.pack_array("i", values)) if self._imu_ok(p) else (R.InvalidParameter, (), None)
+
     def _op_gyro(self, tid: int, p: list[int], data: bytes | None) -> Any:
-        return (
-            (R.OK, (), ptp.pack_array("i", self.gyro_urad_s))
-            if self._imu_ok(p)
-            else (R.InvalidParameter, (), None)
-        )
+        return self._imu_answer(p, self.gyro_urad_s)
 
     def _op_accel(self, tid: int, p: list[int], data: bytes | None) -> Any:
-        return (
-            (R.OK, (), ptp.pack_array("i", self.accel_um_s2))
-            if self._imu_ok(p)
-            else (R.InvalidParameter, (), None)
-        )
+        return self._imu_answer(p, self.accel_um_s2)
 
     def _op_magneto(self, tid: int, p: list[int], data: bytes | None) -> Any:
-        return (
-            (R.OK, (), ptp.pack_array("i", self.magneto_nt))
-            if self._imu_ok(p)
-            else (R.InvalidParameter, (), None)
-        )
+        return self._imu_answer(p, self.magneto_nt)
 
     def _op_imu(self, tid: int, p: list[int], data: bytes | None) -> Any:
-        if not self._imu_ok(p):
-            return R.InvalidParameter, (), None
-        values = [*self.gyro_urad_s, *self.accel_um_s2, *self.magneto_nt, *self._angles_udeg()]
-        return R.OK, (), ptp.pack_array("i", values)
+        return self._imu_answer(p, [*self.gyro_urad_s, *self.accel_um_s2, *self.magneto_nt, *self._angles_udeg()])
 
     def _op_status(self, tid: int, p: list[int], data: bytes | None) -> Any:
         bits = self.status_bits | (ptp.ParrotStatus.SnapshotRequested if self._pending else 0)
