@@ -357,7 +357,9 @@ def rig(row: Row | None = None, *, camera: dict[str, Any] | None = None, errors:
     outlives a daemon), a receiver on a pty driving ``row``, and a started daemon."""
     from capture.daemon import Daemon
     from sim.sequoia import VirtualSequoia
+    from vinemap.devices import register_virtual_devices
 
+    register_virtual_devices()  # the daemon opens sim:// URLs, as under the CLI
     row = row or Row()
     own = tmp is None
     base = Path(tempfile.mkdtemp(prefix="vmrig")) if tmp is None else tmp
