@@ -23,7 +23,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from processing.detect import Detector, cpu_count, detect_images, image_size, list_images  # noqa: E402
+from processing.stages.detect import Detector, cpu_count, detect_images, image_size, list_images  # noqa: E402
 
 
 def _frames(folder: Path, n: int, size: tuple[int, int], seed: int = 0) -> list[Path]:

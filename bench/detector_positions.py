@@ -82,7 +82,7 @@ def main() -> None:
     ap.add_argument("demos", nargs="*", type=Path, help="folders of finished `vinemap demo --out` runs")
     ap.add_argument("--model", action="append", type=Path, help="ONNX model (repeat to compare)")
     args = ap.parse_args()
-    from processing.detect import DEFAULT_MODEL
+    from processing.stages.detect import DEFAULT_MODEL
 
     args.model = args.model or [DEFAULT_MODEL]
     runs: dict[str, list[dict[str, Any]]] = {str(m): [] for m in args.model}

@@ -33,7 +33,7 @@ sys.path.insert(0, str(ROOT))
 
 
 def extremities(model: Path, samples: list, min_px: int) -> dict[str, float]:
-    from processing.detect import Detector, read_rgb
+    from processing.stages.detect import Detector, read_rgb
 
     det = Detector(model)
     below = predicted = 0
@@ -70,8 +70,8 @@ def main() -> None:
     ap.add_argument("--step", type=int, default=2, help="every n-th image (default 2)")
     ap.add_argument("--min-px", type=int, default=1500, help="smallest truth stock looked at, pixels")
     args = ap.parse_args()
-    from processing.detect import DEFAULT_MODEL
     from processing.detect_eval import load_samples
+    from processing.stages.detect import DEFAULT_MODEL
 
     models = args.model or [DEFAULT_MODEL]
     with tempfile.TemporaryDirectory(prefix="vinemap-extremities-") as tmp:

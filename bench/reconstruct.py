@@ -177,8 +177,8 @@ def main() -> None:
         masks = acq / "masks" if args.masks == "truth" else None
         detect_s = None
         if masks is None:  # detection first (timed apart: it could run live too, image by image)
-            from processing import detect
             from processing.context import StageContext
+            from processing.stages import detect
 
             td = time.perf_counter()
             detect.run(StageContext(acq_dir=acq, work_dir=work))  # type: ignore[arg-type]

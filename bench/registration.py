@@ -29,7 +29,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from processing.plyio import write_ply  # noqa: E402
-from processing.register import register  # noqa: E402
+from processing.registration import register  # noqa: E402
 from sim.stockrows import Drift, PairTruth, make_pair  # noqa: E402
 
 OFFSETS = (0.0, 2.0, 5.0, 10.0, 15.0)
@@ -84,7 +84,7 @@ import json, resource, sys, time
 t0 = time.perf_counter()
 import open3d, threadpoolctl  # a worker imports these once, not per row: timed apart
 from processing.plyio import read_ply
-from processing.register import register
+from processing.registration import register
 t1 = time.perf_counter()
 ref, tgt = read_ply(sys.argv[1]), read_ply(sys.argv[2])
 t2 = time.perf_counter()

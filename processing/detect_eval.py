@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from processing.detect import DetectError, Detector, list_images, mask_name, read_rgb
+from processing.stages.detect import DetectError, Detector, list_images, mask_name, read_rgb
 
 logger = logging.getLogger(__name__)
 

@@ -1,6 +1,6 @@
 """The stock-segmentation model contract, read from an ONNX file's ``metadata_props``.
 
-Any ONNX model that declares these keys plugs into ``processing.detect`` without code changes; a model
+Any ONNX model that declares these keys plugs into ``processing.stages.detect`` without code changes; a model
 that declares none (or only some) is refused with an error naming the missing keys, and a model whose
 graph shapes disagree with what it declares is refused too.
 

@@ -28,7 +28,7 @@ STAGES: dict[str, float] = {
     "reflectance": 0.10,
 }
 # a stage whose module is not processing.<stage>
-MODULES = {"register": "processing.register_row"}
+MODULES = {"register": "processing.stages.register"}
 # stages run again even when done: their input includes the row's reference map, which may have been
 # published since (the stage skips by itself when its output was made against the same reference)
 ALWAYS_RUN = {"register"}

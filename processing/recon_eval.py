@@ -139,7 +139,7 @@ def truth_centroids(stocks: list[TruthStock], facing: np.ndarray, voxel: float =
     """Centroids per stock: ``visible`` is the seen surface's where ``seen`` is given (and not empty),
     else the half surface facing the lane, as the stocks stage takes it (``side_centroid``: the side view
     from the lane, in ``voxel`` cells); ``full`` the whole skeleton surface's."""
-    from processing.stocks import side_centroid
+    from processing.stages.stocks import side_centroid
 
     along = np.cross(np.asarray(facing, float), [0.0, 0.0, 1.0])
     along /= np.linalg.norm(along)

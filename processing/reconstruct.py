@@ -9,7 +9,7 @@ Two entry points, both resumable (each stage skips work whose output is complete
   times, masks come from the detect stage (or a given folder), and the chain runs.
 
 :class:`LiveRow` is the piece that runs while the row is being driven: each image is passed to it as it
-arrives and its features are extracted and matched at once (``processing.sfm.FeatureStore``), so that
+arrives and its features are extracted and matched at once (``processing.stages.sfm.FeatureStore``), so that
 after Stop only mapping, dense and stocks remain.
 """
 
@@ -24,10 +24,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from processing import dense, georef, sfm, stocks
 from processing.calibration import read_calibration
 from processing.context import MissingInput, ProgressFn, StageContext
 from processing.settings import ProcessingSettings
+from processing.stages import dense, georef, sfm, stocks
 
 logger = logging.getLogger(__name__)
 
@@ -67,7 +67,7 @@ def run_chain(ctx: StageContext, stages: Sequence[str] = CHAIN, *, on_stage: Cal
         if name == "detect":
             import importlib
 
-            outputs[name] = importlib.import_module("processing.detect").run(ctx)
+            outputs[name] = importlib.import_module("processing.stages.detect").run(ctx)
         else:
             outputs[name] = _MODULES[name].run(ctx)
         seconds[name] = time.perf_counter() - t0

@@ -22,8 +22,8 @@ from typing import Any
 
 import numpy as np
 
-from processing.detect import DetectError, cpu_count, read_rgb
 from processing.model_contract import ModelContract
+from processing.stages.detect import DetectError, cpu_count, read_rgb
 
 logger = logging.getLogger(__name__)
 
@@ -359,8 +359,8 @@ def _score(data: Dataset, maps: tuple[np.ndarray, np.ndarray, np.ndarray], contr
            min_fraction: float = 0.001) -> dict[str, float]:  # fmt: skip
     """Working-resolution figures of ``contract``'s thresholds on labelled data (as ``vinemap detect
     eval`` counts them, but on the grid): mask IoU, precision, recall, F1."""
-    from processing.detect import _drop_small, group_by_centers
     from processing.detect_eval import match_image
+    from processing.stages.detect import _drop_small, group_by_centers
 
     probs, centers, offsets = maps
     inter = union = tp = fp = n_truth = 0
@@ -415,7 +415,7 @@ def tune(model: str | Path, data: Sequence[str | Path], out: str | Path, *, imag
     network with new contract values in its metadata, written to ``out``."""
     import onnx
 
-    from processing.detect import Detector
+    from processing.stages.detect import Detector
 
     det = Detector(model)
     c = det.contract

@@ -10,9 +10,9 @@ import cv2
 import numpy as np
 import pytest
 
-from processing import detect
-from processing.detect import Detector, detect_images, mask_name, read_mask, read_rgb
 from processing.model_contract import ModelContract, ModelContractError, load_contract
+from processing.stages import detect
+from processing.stages.detect import Detector, detect_images, mask_name, read_mask, read_rgb
 from tests.detect_models import (
     H,
     W,

@@ -11,9 +11,9 @@ import pytest
 from click.testing import CliRunner
 
 from processing.coco import CocoError, load_coco, polygons_mask, rle_decode, rle_encode, segmentation_mask
-from processing.detect import DetectError, Detector, mask_name
 from processing.detect_eval import _Scored, average_precision, evaluate, load_samples, match_image
 from processing.model_contract import ModelContract
+from processing.stages.detect import DetectError, Detector, mask_name
 from tests.detect_models import H, W, red_blobs, red_probability_model
 from vinemap.cli import main
 
@@ -267,7 +267,7 @@ def test_cli_refuses_a_model_without_contract(tmp_path: Path) -> None:
 
 
 def test_shipped_default_model_declares_the_contract() -> None:
-    from processing.detect import DEFAULT_MODEL
+    from processing.stages.detect import DEFAULT_MODEL
 
     det = Detector()
     assert det.path == DEFAULT_MODEL and DEFAULT_MODEL.stat().st_size < 5_000_000

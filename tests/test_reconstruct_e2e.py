@@ -61,7 +61,7 @@ def test_live_row_then_mapping(small_pass: Path, tmp_path: Path) -> None:
             row.add(small_pass / "images" / c["rgb"])
         row.finish()
         assert row.images == 12
-    from processing import sfm
+    from processing.stages import sfm
 
     out = sfm.run(StageContext(acq_dir=small_pass, work_dir=work))
     summary = json.loads((out / "summary.json").read_text())
@@ -74,7 +74,7 @@ def test_a_live_row_cut_short_is_continued_by_the_sfm_stage(small_pass: Path, tm
     the rest and matches the first of them with the last stored ones, so the chain does not break."""
     import pycolmap
 
-    from processing import sfm
+    from processing.stages import sfm
 
     work = tmp_path / "work"
     caps = geo.read_captures(small_pass / "captures.json")
@@ -131,7 +131,7 @@ def test_bad_inputs_are_clear_errors(small_pass: Path, tmp_path: Path) -> None:
 
 def test_sceaux_castle_registers(fixtures: Path, tmp_path: Path) -> None:
     """Real photographs (openMVG's Sceaux castle): at least 10 of the 11 images posed with their K."""
-    from processing import sfm
+    from processing.stages import sfm
 
     folder = fixtures / "sceaux_castle" / "images"
     K = np.loadtxt(folder / "K.txt")
@@ -150,7 +150,7 @@ def test_ground_control_points_fix_a_metre_off_track(small_pass: Path, tmp_path:
     cameras sit 1.5 m in front of the only four points that hold them)."""
     import cv2
 
-    from processing import georef, sfm
+    from processing.stages import georef, sfm
 
     truth = json.loads((small_pass / "truth.json").read_text())
     world = recon_eval.load_world(small_pass / "world.json")

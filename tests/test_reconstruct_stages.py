@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from processing import dense, georef, stocks
+from processing.stages import dense, georef, stocks
 
 
 def _rot(axis: str, deg: float | list[float]) -> np.ndarray:

@@ -7,8 +7,8 @@ from typing import Any
 import numpy as np
 import pytest
 
-from processing.register import DeformationField, RegistrationError, Stock, register, register_stocks
-from processing.register_assign import AssignParams
+from processing.registration import DeformationField, RegistrationError, Stock, register, register_stocks
+from processing.registration.assign import AssignParams
 from sim.stockrows import Drift, make_pair
 
 TARGET_KEYS = {
@@ -312,7 +312,7 @@ def test_stray_points_and_a_sparse_target_keep_identities() -> None:
 
 def test_an_offset_beyond_the_search_bound_is_flagged(caplog: pytest.LogCaptureFixture) -> None:
     ref, tgt, truth = make_pair(15, 24, drift=Drift(along_m=25.0), points_per_stock=400)
-    with caplog.at_level("WARNING", logger="processing.register"):
+    with caplog.at_level("WARNING", logger="processing.registration"):
         narrow = register(ref.points, ref.stock_id, tgt.points, tgt.stock_id)
     assert "search bound" in caplog.text
     assert sum(t["match"] is not None for t in narrow["target"]) < len(narrow["target"]) // 2

@@ -63,7 +63,7 @@ def _rows(path: Path) -> dict[str, list[tuple]]:
 
 
 def test_two_passes_keep_identities_and_publish(tmp_path: Path, passes: Path) -> None:
-    from processing.cluster import process_pending
+    from processing.dask_cluster import process_pending
 
     config = _setup(tmp_path, passes)
     states = process_pending(config)
@@ -134,7 +134,7 @@ def test_killed_during_dense_resumes_without_redoing(tmp_path: Path, passes: Pat
 def test_dask_cluster_gives_the_same_rows(tmp_path: Path, passes: Path) -> None:
     from distributed import LocalCluster
 
-    from processing.cluster import process_pending
+    from processing.dask_cluster import process_pending
 
     local = _setup(tmp_path / "local", passes, row="7")
     process_pending(local)

@@ -244,7 +244,7 @@ def _ready(client: Any) -> bool:
 # -- processing and serving ---------------------------------------------------------------------------
 def _process(out: Path, progress: bool, say: Say) -> dict[int, str]:
     from logbook import open_database
-    from processing.cluster import process_pending
+    from processing.dask_cluster import process_pending
     from processing.worker import WorkerConfig
     from vinemap import config as cfg
 

@@ -51,7 +51,7 @@ def detect() -> None:
 @click.option("--redo", is_flag=True, help="Detect again even where a mask exists.")
 def run_cmd(model: Path | None, images: tuple[Path, ...], out: Path, threads: int | None, redo: bool) -> None:
     """Write stock masks for IMAGES (files, or folders: their *_RGB.JPG, else every image)."""
-    from processing.detect import DetectError, detect_images, list_images
+    from processing.stages.detect import DetectError, detect_images, list_images
 
     try:
         paths = [p for arg in images for p in (list_images(arg) if arg.is_dir() else [arg])]
@@ -87,8 +87,8 @@ def eval_cmd(model: Path | None, data: tuple[Path, ...], image_root: Path | None
              iou: float, scope: str, threads: int | None) -> None:  # fmt: skip
     """Mask IoU, stock-level precision/recall and AP50 on labelled DATA: synthetic pass folders (images/,
     masks/, ids/), a folder of them, or COCO instance JSON. The last line is one JSON object."""
-    from processing.detect import DetectError, Detector
     from processing.detect_eval import evaluate, load_samples
+    from processing.stages.detect import DetectError, Detector
 
     try:
         samples = [s for d in data for s in load_samples(d, image_root)]
@@ -177,7 +177,7 @@ def train_cmd(data: tuple[Path, ...], out: Path, val: tuple[Path, ...], size: st
               help="ONNX file to write (same network, new thresholds in its metadata).")  # fmt: skip
 def tune_cmd(model: Path | None, data: tuple[Path, ...], out: Path) -> None:
     """Pick the mask threshold, centre threshold and centre NMS distance on labelled validation DATA."""
-    from processing.detect import DEFAULT_MODEL
+    from processing.stages.detect import DEFAULT_MODEL
     from processing.train_detect import TrainError, tune
 
     try:

@@ -56,9 +56,9 @@ import click
 def register(reference: Path, target: Path, out: Path, method: str, plot: Path | None, eps_m: float) -> None:  # fmt: skip
     """Register the stocks of TARGET onto those of REFERENCE; write result.json (and a plot)."""
     from processing.plyio import PlyError, read_ply
-    from processing.register import Method, RegistrationError
-    from processing.register import register as run_registration
-    from processing.register_stocks import cluster_stocks
+    from processing.registration import Method, RegistrationError
+    from processing.registration import register as run_registration
+    from processing.registration.sides import cluster_stocks
 
     try:
         ref, tgt = read_ply(reference), read_ply(target)
@@ -96,7 +96,7 @@ def plot_result(
     import matplotlib.pyplot as plt
     import numpy as np
 
-    from processing.register import DeformationField
+    from processing.registration import DeformationField
 
     step = max(1, (len(ref_pts) + len(tgt_pts)) // 60000)  # keep the PNG quick to draw
     rp, tp, tid = ref_pts[::step], tgt_pts[::step], tgt_ids[::step]

@@ -54,7 +54,7 @@ def process(target: str | None, all_pending: bool, cluster: str | None, out: Pat
     if all_pending == (target is not None):
         raise click.UsageError("give either TARGET or --all-pending")
     if all_pending:
-        from processing.cluster import process_pending
+        from processing.dask_cluster import process_pending
 
         states = process_pending(_worker_config(), cluster=cluster,
                                  on_job=lambda j, s: click.echo(f"job {j}: {s}", err=True))

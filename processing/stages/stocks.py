@@ -332,7 +332,7 @@ def _flag_wide(stocks: list[StockRecord]) -> None:
 # -- the stage --------------------------------------------------------------------------------------------
 def run(ctx: StageContext) -> Path:
     """Stocks of the dense points; returns ``work_dir/stocks``."""
-    from processing.dense import read_dense
+    from processing.stages.dense import read_dense
 
     out = ctx.stage_dir("stocks")
     if (out / "stocks.json").is_file() and (out / "stocks.ply").is_file():

@@ -28,6 +28,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from processing.model_contract import DetectError, ModelContract, ModelContractError, load_contract
+from processing.models import DEFAULT_MODEL
 
 logger = logging.getLogger(__name__)
 
@@ -47,7 +48,6 @@ __all__ = [
     "write_mask",
 ]
 
-DEFAULT_MODEL = Path(__file__).resolve().parent / "models" / "stock_seg.onnx"
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".tif", ".tiff")
 Progress = Callable[[float, str], None]
 

@@ -32,7 +32,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from processing.register_assign import (
+from processing.registration.assign import (
     FRAGMENT,
     MERGED,
     SINGLE,
@@ -41,9 +41,9 @@ from processing.register_assign import (
     assign,
     candidate_tables,
 )
-from processing.register_field import DeformationField
-from processing.register_icp import IcpResult, refine
-from processing.register_stocks import (
+from processing.registration.field import DeformationField
+from processing.registration.icp import IcpResult, refine
+from processing.registration.sides import (
     RegistrationError,
     RowFrame,
     Side,
@@ -112,7 +112,7 @@ def register_stocks(
         if method == "global":
             elements, fits = _global(tgt, ref, params or AssignParams())
         else:
-            from processing.register_paper import paper_assign
+            from processing.registration.paper import paper_assign
 
             elements, fits = paper_assign(tgt, ref)
     result = _result(ref, tgt, elements, fits, method)

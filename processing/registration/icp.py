@@ -11,8 +11,8 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from processing.register_assign import Element
-from processing.register_stocks import Side
+from processing.registration.assign import Element
+from processing.registration.sides import Side
 
 WINDOW_M = 1.2  # neighbours within this distance along the row join the first alignment
 MAX_SOURCE = 500  # points of a target stock in its final ICP

@@ -21,13 +21,13 @@ from typing import Any
 import numpy as np
 
 from processing.context import MissingInput, StageContext
-from processing.dense import make_views, mask_path, resolve_masks
-from processing.detect import image_size, read_mask
 from processing.geo import LocalFrame
-from processing.georef import read_georef
 from processing.odometry import warp_of
 from processing.plyio import read_ply
 from processing.sequoia_meta import MetadataError, irradiance, radiance, read_band
+from processing.stages.dense import make_views, mask_path, resolve_masks
+from processing.stages.detect import image_size, read_mask
+from processing.stages.georef import read_georef
 
 logger = logging.getLogger(__name__)
 BANDS = ("GRE", "RED", "REG", "NIR")

@@ -1,7 +1,7 @@
 """The register stage: this acquisition's stocks onto its row's reference map.
 
 A reference acquisition is its own map (each stock matched to itself). A target is registered stock by
-stock onto the reference's ``stocks.ply`` (``processing.register``); before its row has a reference it
+stock onto the reference's ``stocks.ply`` (``processing.registration``); before its row has a reference it
 is left unregistered, and says so. Output: ``register/result.json`` in the shape of ``vinemap register``
 plus ``role`` and ``reference_stocks``.
 """
@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from processing import register
+from processing import registration as register
 from processing.context import MissingInput, StageContext
 from processing.ingest import Plan
 from processing.plyio import read_ply
@@ -61,7 +61,7 @@ def run(ctx: StageContext) -> Path:
 
 
 def _stage_centroids(entries: list[dict], stocks_json: Path) -> None:
-    """The stocks stage's centroid of each stock (its side view, see ``processing.stocks``) in place of the
+    """The stocks stage's centroid of each stock (its side view, see ``processing.stages.stocks``) in place of the
     plain mean of its points that the registration works with: one position per stock everywhere."""
     if not stocks_json.is_file():
         return

@@ -36,9 +36,9 @@ import numpy as np
 
 from processing.context import MissingInput, StageContext, StageError
 from processing.geo import LocalFrame
-from processing.georef import _opencv_dist, read_georef
 from processing.odometry import warp_of
 from processing.plyio import write_ply
+from processing.stages.georef import _opencv_dist, read_georef
 from processing.threads import limit_blas
 
 logger = logging.getLogger(__name__)

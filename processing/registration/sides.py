@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.ndimage import gaussian_filter
 
-from processing.stocks import cell_means
+from processing.stages.stocks import cell_means
 
 logger = logging.getLogger(__name__)
 

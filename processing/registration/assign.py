@@ -22,7 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from processing.register_stocks import CELL_M, Side, shape_images
+from processing.registration.sides import CELL_M, Side, shape_images
 
 SINGLE, MERGED, FRAGMENT = 0, 1, 2
 # (target stocks, reference stocks) covered by each element kind

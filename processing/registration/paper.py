@@ -12,9 +12,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from processing.register_assign import SINGLE, Element
-from processing.register_icp import IcpResult, icp, translation
-from processing.register_stocks import Side
+from processing.registration.assign import SINGLE, Element
+from processing.registration.icp import IcpResult, icp, translation
+from processing.registration.sides import Side
 
 GROUP = 3
 GROUP_DIST_M = (0.5, 0.1, 0.03)  # ICP correspondence distances for whole groups, coarse to fine

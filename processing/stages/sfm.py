@@ -257,10 +257,10 @@ class _Worker:
         import sys
         import threading
 
-        root = str(Path(__file__).resolve().parents[1])
+        root = str(Path(__file__).resolve().parents[2])
         env = dict(os.environ, PYTHONPATH=os.pathsep.join([root, os.environ.get("PYTHONPATH", "")]).rstrip(os.pathsep),
                    OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1")
-        self._proc = subprocess.Popen([sys.executable, "-c", "from processing.sfm import _serve; _serve()"],
+        self._proc = subprocess.Popen([sys.executable, "-c", "from processing.stages.sfm import _serve; _serve()"],
                                       stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env)
         self._pending: collections.deque[Any] = collections.deque()
         self._lock = threading.Lock()

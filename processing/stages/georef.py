@@ -41,7 +41,7 @@ import numpy as np
 from processing.context import MissingInput, StageContext, StageError
 from processing.geo import GcpFile, LocalFrame, read_gcp, read_geo, transform, working_crs
 from processing.odometry import AlongTrackWarp, along_track_warp
-from processing.sfm import Prior, priors_from_geo, read_frame, read_model, resolve_geo
+from processing.stages.sfm import Prior, priors_from_geo, read_frame, read_model, resolve_geo
 
 logger = logging.getLogger(__name__)
 
