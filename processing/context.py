@@ -1,4 +1,4 @@
-"""What every processing stage receives, and the root of the processing errors.
+"""What every processing stage receives (its errors are in ``processing.errors``).
 
 A stage is a module with ``run(ctx: StageContext) -> Path``: it reads its inputs from ``ctx.acq_dir`` and
 from earlier stages' outputs under ``ctx.work_dir``, writes its own output under
@@ -13,21 +13,16 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from processing.errors import MissingInput, StageError
 from processing.settings import ProcessingSettings
+
+__all__ = ["MissingInput", "ProgressFn", "StageContext", "StageError"]
 
 ProgressFn = Callable[[float, str], None]
 
 
 def _no_progress(fraction: float, message: str) -> None:
     return None
-
-
-class StageError(Exception):
-    """Base of the processing stages' errors: a stage could not produce its output."""
-
-
-class MissingInput(StageError):
-    """A stage's input (an earlier stage's output, or a file of the acquisition) is absent or unreadable."""
 
 
 @dataclass

@@ -57,6 +57,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
+from processing.errors import DetectError
+
 logger = logging.getLogger(__name__)
 
 PREFIX = "vinemap."
@@ -66,10 +68,6 @@ KIND_KEYS = {"probability": ("threshold",), "instances": ("score_threshold",)}
 
 Dim = int | str | None  # a fixed size, a symbolic name, or unknown
 Shape = Sequence[Dim]
-
-
-class DetectError(Exception):
-    """Base of the detection stage's errors."""
 
 
 class ModelContractError(DetectError):

@@ -13,6 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
+from processing.errors import PlyError
+
 logger = logging.getLogger(__name__)
 
 _TYPES = {
@@ -32,10 +34,6 @@ _NAMES = {
     "f8": "double",
 }
 _FORMATS = {"ascii": "", "binary_little_endian": "<", "binary_big_endian": ">"}
-
-
-class PlyError(Exception):
-    """A file that is not a PLY point cloud we can read (the message says what and where)."""
 
 
 @dataclass

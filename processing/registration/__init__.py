@@ -32,6 +32,7 @@ from typing import Any, Literal
 
 import numpy as np
 
+from processing.errors import RegistrationError
 from processing.registration.assign import (
     FRAGMENT,
     MERGED,
@@ -44,7 +45,6 @@ from processing.registration.assign import (
 from processing.registration.field import DeformationField
 from processing.registration.icp import IcpResult, refine
 from processing.registration.sides import (
-    RegistrationError,
     RowFrame,
     Side,
     Stock,

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.ndimage import gaussian_filter
 
+from processing.errors import RegistrationError
 from processing.stages.stocks import cell_means
 
 logger = logging.getLogger(__name__)
@@ -22,10 +23,6 @@ CELL_M = 0.04  # descriptor cell
 X_HALF_M, Y_HALF_M, Z_LOW_M, Z_HIGH_M = 1.0, 0.28, -0.12, 1.6  # descriptor extent around the anchor
 NX, NY, NZ = round(2 * X_HALF_M / CELL_M), round(2 * Y_HALF_M / CELL_M), round((Z_HIGH_M - Z_LOW_M) / CELL_M)
 DIM = (NX + NY) * NZ
-
-
-class RegistrationError(Exception):
-    """Input that cannot be registered (the message says why)."""
 
 
 @dataclass
