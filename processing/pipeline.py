@@ -1,7 +1,10 @@
 """The order of the stages, in one place, and the loop that runs them resumably.
 
-``run_pipeline`` knows nothing of the logbook: the worker (in-process) and a Dask task (on another
-machine) both call it and report through callbacks, so both paths produce the same files and rows.
+``STAGES`` is the one list of stages: the worker runs all of them, ``vinemap reconstruct`` the stretch
+``stages_between("sfm", "stocks")`` (``processing.reconstruct``). Stage ``X`` is the module
+``processing.stages.X``. ``run_pipeline`` knows nothing of the logbook: the worker (in-process) and a Dask
+task (on another machine) both call it and report through callbacks, so both paths produce the same files
+and rows.
 """
 
 from __future__ import annotations
@@ -27,8 +30,6 @@ STAGES: dict[str, float] = {
     "register": 0.08,
     "reflectance": 0.10,
 }
-# a stage whose module is not processing.<stage>
-MODULES = {"register": "processing.stages.register"}
 # stages run again even when done: their input includes the row's reference map, which may have been
 # published since (the stage skips by itself when its output was made against the same reference)
 ALWAYS_RUN = {"register"}
@@ -40,6 +41,7 @@ class StageRun:
     output: Path
     seconds: float
     skipped: bool
+    cpu_seconds: float = 0.0  # process CPU time (all threads)
 
 
 StageCallback = Callable[[str], None]
@@ -48,7 +50,15 @@ JobProgress = Callable[[str, float, str], None]  # stage, fraction of the job, m
 
 
 def stage_module(stage: str):  # noqa: ANN201 - a module
-    return importlib.import_module(MODULES.get(stage, f"processing.{stage}"))
+    if stage not in STAGES:
+        raise ValueError(f"unknown stage {stage!r} (one of {', '.join(STAGES)})")
+    return importlib.import_module(f"processing.stages.{stage}")
+
+
+def stages_between(first: str, last: str) -> tuple[str, ...]:
+    """The stages from ``first`` to ``last`` (both included), in pipeline order."""
+    names = list(STAGES)
+    return tuple(names[names.index(first) : names.index(last) + 1])
 
 
 def run_pipeline(
@@ -81,13 +91,13 @@ def run_pipeline(
         else:
             if on_start:
                 on_start(name)
-            stage_progress(0.0, f"{name}: starting")
+            stage_progress(0.0, "starting")
             ctx.progress = stage_progress
-            t0 = time.monotonic()
+            t0, c0 = time.monotonic(), time.process_time()
             output = stage_module(name).run(ctx)
-            run = StageRun(name, Path(output), time.monotonic() - t0, skipped=False)
+            run = StageRun(name, Path(output), time.monotonic() - t0, False, time.process_time() - c0)
             runs.append(run)
-            logger.info("stage %s done in %.1f s: %s", name, run.seconds, output)
+            logger.info("stage %s done in %.1f s (%.1f CPU s): %s", name, run.seconds, run.cpu_seconds, output)
             if on_done:
                 on_done(run)
         before += weight

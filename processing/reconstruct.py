@@ -26,13 +26,13 @@ from typing import Any
 
 from processing.calibration import read_calibration
 from processing.context import MissingInput, ProgressFn, StageContext
+from processing.pipeline import run_pipeline, stages_between
 from processing.settings import ProcessingSettings
-from processing.stages import dense, georef, sfm, stocks
+from processing.stages import sfm
 
 logger = logging.getLogger(__name__)
 
-CHAIN = ("sfm", "georef", "dense", "stocks")
-_MODULES = {"sfm": sfm, "georef": georef, "dense": dense, "stocks": stocks}
+CHAIN = stages_between("sfm", "stocks")  # of the one list of stages (processing.pipeline.STAGES)
 
 
 @dataclass
@@ -52,31 +52,19 @@ class ReconstructResult:
 
 
 def run_chain(ctx: StageContext, stages: Sequence[str] = CHAIN, *, on_stage: Callable[[str, float], None] | None = None) -> ReconstructResult:
-    """Run ``stages`` in order (``detect`` first when listed); returns each stage's output and seconds."""
-    outputs: dict[str, Path] = {}
-    seconds: dict[str, float] = {}
-    cpu: dict[str, float] = {}
+    """Run ``stages`` in order (``run_pipeline``); returns each stage's output and seconds."""
     progress = ctx.progress
-    for i, name in enumerate(stages):
-        def stage_progress(f: float, msg: str, _i: int = i, _name: str = name) -> None:
-            progress((_i + f) / len(stages), f"{_name}: {msg}")
-
-        ctx.progress = stage_progress
-        t0 = time.perf_counter()
-        c0 = time.process_time()
-        if name == "detect":
-            import importlib
-
-            outputs[name] = importlib.import_module("processing.stages.detect").run(ctx)
-        else:
-            outputs[name] = _MODULES[name].run(ctx)
-        seconds[name] = time.perf_counter() - t0
-        cpu[name] = time.process_time() - c0
-        logger.info("%s: %.1f s (%.1f CPU s)", name, seconds[name], cpu[name])
-        if on_stage:
-            on_stage(name, seconds[name])
-    ctx.progress = progress
-    return ReconstructResult(ctx.work_dir, outputs, seconds, cpu)
+    try:
+        runs = run_pipeline(
+            ctx, stages=stages, on_done=(lambda r: on_stage(r.stage, r.seconds)) if on_stage else None,
+            on_progress=lambda stage, f, msg: progress(f, f"{stage}: {msg}"),
+        )
+    finally:
+        ctx.progress = progress
+    return ReconstructResult(
+        ctx.work_dir, {r.stage: r.output for r in runs}, {r.stage: r.seconds for r in runs},
+        {r.stage: r.cpu_seconds for r in runs},
+    )
 
 
 def reconstruct_folder(

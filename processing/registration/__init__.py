@@ -2,11 +2,11 @@
 
 Public API::
 
-    register(reference_points, reference_ids, target_points, target_ids, method="global") -> dict
-    register_stocks(reference: list[Stock], target: list[Stock], method="global") -> dict
+    register(reference_points, reference_ids, target_points, target_ids, method="global") -> RegistrationResult
+    register_stocks(reference: list[Stock], target: list[Stock], method="global") -> RegistrationResult
     DeformationField.from_result(result)(points) -> points on the reference
 
-The result is what ``result.json`` holds::
+The result (``registration.result``) is what ``result.json`` holds (``RegistrationResult.to_json``)::
 
     {"reference": [{"id", "centroid", "points"}],
      "target": [{"id", "centroid", "points", "match", "status", "transform", "fitness", "inlier_rmse",
@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import logging
 import time
-from typing import Any, Literal
+from typing import Literal
 
 import numpy as np
 
@@ -44,6 +44,7 @@ from processing.registration.assign import (
 )
 from processing.registration.field import DeformationField
 from processing.registration.icp import IcpResult, refine
+from processing.registration.result import MatchStatus, ReferenceStock, RegistrationResult, TargetStock
 from processing.registration.sides import (
     RowFrame,
     Side,
@@ -57,6 +58,7 @@ __all__ = [
     "AssignParams",
     "DeformationField",
     "RegistrationError",
+    "RegistrationResult",
     "Stock",
     "register",
     "register_stocks",
@@ -78,7 +80,7 @@ def register(
     eps_m: float = 0.30,
     voxel_m: float = 0.02,
     params: AssignParams | None = None,
-) -> dict[str, Any]:
+) -> RegistrationResult:
     """Register target points onto reference points; ids are per-point stock ids (None: DBSCAN clusters)."""
     t0 = time.perf_counter()
     ref = stocks_from_points(reference_points, reference_ids, eps_m=eps_m, voxel_m=voxel_m)
@@ -93,7 +95,7 @@ def register_stocks(
     *,
     params: AssignParams | None = None,
     started: float | None = None,
-) -> dict[str, Any]:
+) -> RegistrationResult:
     """Register target stocks onto reference stocks (see the module doc for the result)."""
     from threadpoolctl import threadpool_limits
 
@@ -116,8 +118,8 @@ def register_stocks(
 
             elements, fits = paper_assign(tgt, ref)
     result = _result(ref, tgt, elements, fits, method)
-    result["seconds"] = round(time.perf_counter() - t0, 4)
-    matched = sum(t["match"] is not None for t in result["target"])
+    result.seconds = round(time.perf_counter() - t0, 4)
+    matched = result.matched()
     few = matched < 0.5 * min(len(ref.stocks), len(tgt.stocks))
     if method == "global" and min(len(ref.stocks), len(tgt.stocks)) >= 8 and few:
         logger.warning(
@@ -126,7 +128,7 @@ def register_stocks(
         )  # fmt: skip
     logger.info(
         "registered %d target stocks onto %d (%s): %d matched, %d unmatched reference, %.2f s",
-        len(tgt.stocks), len(ref.stocks), method, matched, len(result["unmatched_reference"]), result["seconds"],
+        len(tgt.stocks), len(ref.stocks), method, matched, len(result.unmatched_reference), result.seconds,
     )  # fmt: skip
     return result
 
@@ -221,42 +223,30 @@ def _sides(reference: list[Stock], target: list[Stock]) -> tuple[Side, Side]:
     return build_side(reference, fr), build_side(target, ft)
 
 
-def _result(
-    ref: Side, tgt: Side, elements: list[Element], fits: list[IcpResult], method: str
-) -> dict[str, Any]:
+def _result(ref: Side, tgt: Side, elements: list[Element], fits: list[IcpResult], method: str) -> RegistrationResult:
     to_abs = np.linalg.inv(ref.frame.matrix())
     from_abs = tgt.frame.matrix()
-    entries: dict[int, dict[str, Any]] = {}
+    status = {FRAGMENT: MatchStatus.FRAGMENT, MERGED: MatchStatus.MERGED}
+    entries: dict[int, TargetStock] = {}
     for e, fit in zip(elements, fits, strict=True):
-        transform = to_abs @ fit.transform @ from_abs
+        transform = (to_abs @ fit.transform @ from_abs).tolist()
+        merged_with = [ref.stocks[r].id for r in e.references[1:]] if e.kind == MERGED else None
         for k in e.targets:
-            entry = {
-                "match": ref.stocks[e.references[0]].id,
-                "status": "fragment" if e.kind == FRAGMENT else ("merged" if e.kind == MERGED else "matched"),
-                "transform": transform.tolist(),
-                "fitness": round(fit.fitness, 4),
-                "inlier_rmse": round(fit.inlier_rmse, 5),
-                "inliers": fit.inliers,
-            }
-            if e.kind == MERGED:
-                entry["merged_with"] = [ref.stocks[r].id for r in e.references[1:]]
-            entries[k] = entry
-    unmatched = {
-        "match": None,
-        "status": "new",
-        "transform": None,
-        "fitness": 0.0,
-        "inlier_rmse": None,
-        "inliers": 0,
-    }
+            s = tgt.stocks[k]
+            entries[k] = TargetStock(
+                s.id, _centroid(s), len(s.points), ref.stocks[e.references[0]].id,
+                status.get(e.kind, MatchStatus.MATCHED), transform, round(fit.fitness, 4),
+                round(fit.inlier_rmse, 5), fit.inliers, merged_with,
+            )  # fmt: skip
     used = {r for e in elements for r in e.references}
-    return {
-        "method": method,
-        "reference": [_stock_entry(s) for s in ref.stocks],
-        "target": [{**_stock_entry(s), **entries.get(k, unmatched)} for k, s in enumerate(tgt.stocks)],
-        "unmatched_reference": [s.id for k, s in enumerate(ref.stocks) if k not in used],
-    }
+    return RegistrationResult(
+        reference=[ReferenceStock(s.id, _centroid(s), len(s.points)) for s in ref.stocks],
+        target=[entries.get(k) or TargetStock(s.id, _centroid(s), len(s.points), None, MatchStatus.NEW, None, 0.0, None, 0)
+                for k, s in enumerate(tgt.stocks)],  # fmt: skip
+        unmatched_reference=[s.id for k, s in enumerate(ref.stocks) if k not in used],
+        method=method,
+    )
 
 
-def _stock_entry(s: Stock) -> dict[str, Any]:
-    return {"id": s.id, "centroid": [float(v) for v in s.centroid], "points": len(s.points)}
+def _centroid(s: Stock) -> list[float]:
+    return [float(v) for v in s.centroid]

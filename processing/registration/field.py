@@ -7,11 +7,10 @@ At a stock's own position the field is exactly that stock's transform.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
-from typing import Any
-
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
+
+from processing.registration.result import RegistrationResult
 
 
 class DeformationField:
@@ -34,12 +33,12 @@ class DeformationField:
         self.transforms = mats[order]
 
     @classmethod
-    def from_result(cls, result: Mapping[str, Any]) -> DeformationField:
+    def from_result(cls, result: RegistrationResult) -> DeformationField:
         """The field of a ``register`` result: every target stock that got a transform."""
-        got = [t for t in result["target"] if t.get("transform") is not None]
+        got = [t for t in result.target if t.transform is not None]
         if not got:
             raise ValueError("the registration matched no stock: no field to interpolate")
-        return cls(np.array([t["centroid"] for t in got]), np.array([t["transform"] for t in got]))
+        return cls(np.array([t.centroid for t in got]), np.array([t.transform for t in got]))
 
     def _along(self, p: np.ndarray) -> np.ndarray:
         return (p - self.origin) @ self.axis

@@ -15,7 +15,7 @@ import numpy as np
 from scipy.ndimage import gaussian_filter
 
 from processing.errors import RegistrationError
-from processing.stages.stocks import cell_means
+from processing.pointcloud import dbscan, voxel_downsample, voxel_downsample_each
 
 logger = logging.getLogger(__name__)
 
@@ -108,14 +108,11 @@ def cluster_stocks(
     Open3D's DBSCAN memory grows with neighbours per point, hence the downsampling first; ids are given in
     order along the row (PCA axis of the points).
     """
-    import open3d as o3d
-
     if len(points) == 0:
         return np.zeros(0, dtype=np.int64)
     local = points - points.mean(axis=0)
-    centres, inverse, _ = cell_means(local, np.floor(local / voxel_m).astype(np.int64))
-    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(centres))
-    vox_labels = np.asarray(pcd.cluster_dbscan(eps=eps_m, min_points=min_points), dtype=np.int64)
+    centres, inverse, _ = voxel_downsample(local, voxel_m)
+    vox_labels = dbscan(centres, eps_m, min_points)
     n = int(vox_labels.max()) + 1 if len(vox_labels) else 0
     if n == 0:
         return np.full(len(points), -1, dtype=np.int64)
@@ -161,8 +158,8 @@ def build_side(
     order = np.argsort([np.median(p[:, 0]) for p in local], kind="stable")
     stocks = [stocks[k] for k in order]
     local = [local[k] for k in order]
-    fine = voxel_downsample(local, fine_m)
-    coarse = without_strays(voxel_downsample(fine, coarse_m))
+    fine = voxel_downsample_each(local, fine_m)
+    coarse = without_strays(voxel_downsample_each(fine, coarse_m))
     anchor = np.array([foot(p) for p in coarse]).reshape(-1, 3)
     lev = levelling(coarse, anchor)
     if not np.allclose(lev, np.eye(3)):
@@ -217,24 +214,6 @@ def levelling(coarse: list[np.ndarray], anchor: np.ndarray) -> np.ndarray:
     ry = np.array([[cp, 0.0, sp], [0.0, 1.0, 0.0], [-sp, 0.0, cp]])  # (1, 0, tan pitch) -> along x
     rx = np.array([[1.0, 0.0, 0.0], [0.0, cr, -sr], [0.0, sr, cr]])  # (0, tan roll, 1) -> up
     return rx @ ry
-
-
-def voxel_downsample(clouds: list[np.ndarray], voxel_m: float) -> list[np.ndarray]:
-    """Mean point per occupied voxel, for many small clouds in one vectorised pass."""
-    if not clouds:
-        return []
-    sizes = np.array([len(c) for c in clouds])
-    allp = np.concatenate(clouds)
-    owner = np.repeat(np.arange(len(clouds)), sizes)
-    cell = np.floor((allp - allp.min(axis=0)) / voxel_m).astype(np.int64)
-    span = cell.max(axis=0) + 1
-    key = ((owner * span[0] + cell[:, 0]) * span[1] + cell[:, 1]) * span[2] + cell[:, 2]
-    uniq, inverse = np.unique(key, return_inverse=True)
-    counts = np.bincount(inverse)
-    means = np.column_stack([np.bincount(inverse, weights=allp[:, k]) / counts for k in range(3)])
-    vox_owner = uniq // (span[0] * span[1] * span[2])
-    bounds = np.searchsorted(vox_owner, np.arange(len(clouds) + 1))
-    return [means[bounds[k] : bounds[k + 1]] for k in range(len(clouds))]
 
 
 def foot(p: np.ndarray) -> np.ndarray:

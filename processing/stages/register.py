@@ -2,8 +2,9 @@
 
 A reference acquisition is its own map (each stock matched to itself). A target is registered stock by
 stock onto the reference's ``stocks.ply`` (``processing.registration``); before its row has a reference it
-is left unregistered, and says so. Output: ``register/result.json`` in the shape of ``vinemap register``
-plus ``role`` and ``reference_stocks``.
+is left unregistered, and says so. Output: ``register/result.json``, a ``RegistrationResult`` in the shape
+of ``vinemap register`` plus ``role``, ``reference_stocks`` and per target stock ``residual_m`` (and
+``field_transform`` for one without a transform of its own).
 """
 
 from __future__ import annotations
@@ -14,10 +15,11 @@ from pathlib import Path
 
 import numpy as np
 
-from processing import registration as register
+from processing import registration
 from processing.context import MissingInput, StageContext
 from processing.ingest import Plan
 from processing.plyio import read_ply
+from processing.registration.result import MatchStatus, ReferenceStock, RegistrationResult, TargetStock
 
 logger = logging.getLogger(__name__)
 IDENTITY = np.eye(4).tolist()
@@ -26,7 +28,7 @@ IDENTITY = np.eye(4).tolist()
 def run(ctx: StageContext) -> Path:
     out = ctx.stage_dir("register") / "result.json"
     plan = Plan.load(ctx.acq_dir)
-    if out.is_file() and json.loads(out.read_text()).get("reference_stocks") == plan.reference_stocks:
+    if out.is_file() and RegistrationResult.load(out).reference_stocks == plan.reference_stocks:
         return out  # done against the same reference (a row's first reference arriving later re-runs it)
     stocks_ply = ctx.stage_dir("stocks") / "stocks.ply"
     if not stocks_ply.is_file():
@@ -39,72 +41,71 @@ def run(ctx: StageContext) -> Path:
         result = _self_map(target.points, target.stock_id)
     elif plan.reference_stocks and Path(plan.reference_stocks).is_file():
         ref = read_ply(plan.reference_stocks)
-        result = register.register(ref.points, ref.stock_id, target.points, target.stock_id, method="global")
+        result = registration.register(ref.points, ref.stock_id, target.points, target.stock_id, method="global")
     else:
         logger.warning("row %s has no reference map yet: acquisition %s left unregistered", plan.row, plan.uuid)
-        result = _self_map(target.points, target.stock_id, status="unregistered")
-    _stage_centroids(result["target"], stocks_ply.with_name("stocks.json"))
+        result = _self_map(target.points, target.stock_id, status=MatchStatus.UNREGISTERED)
+    _stage_centroids(result.target, stocks_ply.with_name("stocks.json"))
     if plan.role == "reference":
-        _stage_centroids(result["reference"], stocks_ply.with_name("stocks.json"))
+        _stage_centroids(result.reference, stocks_ply.with_name("stocks.json"))
     elif plan.reference_stocks:
-        _stage_centroids(result["reference"], Path(plan.reference_stocks).with_name("stocks.json"))
+        _stage_centroids(result.reference, Path(plan.reference_stocks).with_name("stocks.json"))
     _residuals(result)
     _place_unmatched(result)
-    result["role"] = plan.role
-    result["reference_stocks"] = plan.reference_stocks
+    result.role = plan.role
+    result.reference_stocks = plan.reference_stocks
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_suffix(".part")
-    tmp.write_text(json.dumps(result))
+    tmp.write_text(json.dumps(result.to_json()))
     tmp.replace(out)
-    ctx.report(1.0, f"{sum(t['match'] is not None for t in result['target'])} stocks matched")
+    ctx.report(1.0, f"{result.matched()} stocks matched")
     return out
 
 
-def _stage_centroids(entries: list[dict], stocks_json: Path) -> None:
+def _stage_centroids(entries: list[ReferenceStock] | list[TargetStock], stocks_json: Path) -> None:
     """The stocks stage's centroid of each stock (its side view, see ``processing.stages.stocks``) in place of the
     plain mean of its points that the registration works with: one position per stock everywhere."""
     if not stocks_json.is_file():
         return
     by_id = {int(s["id"]): s["centroid"] for s in json.loads(stocks_json.read_text())["stocks"]}
     for e in entries:
-        if int(e["id"]) in by_id:
-            e["centroid"] = by_id[int(e["id"])]
+        if int(e.id) in by_id:
+            e.centroid = by_id[int(e.id)]
 
 
-def _residuals(result: dict) -> None:
+def _residuals(result: RegistrationResult) -> None:
     """Per matched stock: distance from its registered centroid to its reference stock's centroid."""
-    refs = {r["id"]: np.asarray(r["centroid"], dtype=float) for r in result["reference"]}
-    for t in result["target"]:
-        if t.get("match") is None or t.get("transform") is None or t["match"] not in refs:
-            t["residual_m"] = None
+    refs = {r.id: np.asarray(r.centroid, dtype=float) for r in result.reference}
+    for t in result.target:
+        if t.match is None or t.transform is None or t.match not in refs:
+            t.residual_m = None
             continue
-        moved = (np.asarray(t["transform"], dtype=float) @ np.append(np.asarray(t["centroid"], dtype=float), 1.0))[:3]
-        t["residual_m"] = float(np.linalg.norm(moved - refs[t["match"]]))
+        moved = (np.asarray(t.transform, dtype=float) @ np.append(np.asarray(t.centroid, dtype=float), 1.0))[:3]
+        t.residual_m = float(np.linalg.norm(moved - refs[t.match]))
 
 
-def _place_unmatched(result: dict) -> None:
+def _place_unmatched(result: RegistrationResult) -> None:
     """New stocks (and fragments) have no transform of their own: the row's deformation field, interpolated
     from their matched neighbours, places them on the reference map (``field_transform``)."""
-    if not any(t.get("transform") for t in result["target"]):
+    if not any(t.transform for t in result.target):
         return
-    field = register.DeformationField.from_result(result)
-    for t in result["target"]:
-        if t.get("transform") is None:
-            t["field_transform"] = field.transform_at(np.asarray(t["centroid"], dtype=float)).tolist()
+    field = registration.DeformationField.from_result(result)
+    for t in result.target:
+        if t.transform is None:
+            t.field_transform = field.transform_at(np.asarray(t.centroid, dtype=float)).tolist()
 
 
-def _self_map(points: np.ndarray, ids: np.ndarray | None, status: str = "reference") -> dict:
+def _self_map(points: np.ndarray, ids: np.ndarray | None, status: MatchStatus = MatchStatus.REFERENCE) -> RegistrationResult:
     if ids is None:
         raise MissingInput("stocks.ply has no stock_id property")
-    stocks = []
+    matched = status == MatchStatus.REFERENCE
+    target, reference = [], []
     for sid in sorted(int(i) for i in np.unique(ids) if i >= 0):
         pts = points[ids == sid]
-        stocks.append({"id": sid, "centroid": pts.mean(axis=0).tolist(), "points": len(pts)})
-    matched = status == "reference"
-    target = [
-        {**s, "match": s["id"] if matched else None, "status": status, "transform": IDENTITY if matched else None,
-         "fitness": 1.0 if matched else None, "inlier_rmse": 0.0 if matched else None,
-         "inliers": s["points"] if matched else None}
-        for s in stocks
-    ]
-    return {"reference": stocks if matched else [], "target": target, "unmatched_reference": [], "seconds": 0.0}
+        centroid, n = pts.mean(axis=0).tolist(), len(pts)
+        if matched:
+            reference.append(ReferenceStock(sid, list(centroid), n))
+            target.append(TargetStock(sid, centroid, n, sid, status, IDENTITY, 1.0, 0.0, n))
+        else:
+            target.append(TargetStock(sid, centroid, n, None, status, None, None, None, None))
+    return RegistrationResult(reference, target, [], 0.0)

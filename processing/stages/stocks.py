@@ -1,7 +1,8 @@
 """Stocks stage: the dense stock points split into ordered stocks, each with its descriptors.
 
 1. Voxel-downsample (``settings.voxel_m``, 2 cm): Open3D's DBSCAN memory grows with neighbours per point.
-2. DBSCAN (Open3D ``cluster_dbscan``, ``settings.dbscan_eps_m`` = 0.30 m as the paper).
+2. DBSCAN (Open3D ``cluster_dbscan``, ``settings.dbscan_eps_m`` = 0.30 m as the paper). Both steps are
+   ``processing.pointcloud``'s, the one way from points to clusters (the registration's too).
 3. A cluster holding several trunks (neighbours joined by their cordon arms, or a pair grown close
    together) is split: the lower part of the cluster is clustered again at trunk scale; two or more
    trunks standing apart split it at the midpoints between them along the row. Trunk pieces closer than
@@ -35,6 +36,7 @@ import numpy as np
 
 from processing.context import MissingInput, StageContext, StageError
 from processing.plyio import write_ply
+from processing.pointcloud import cell_means, dbscan, voxel_downsample
 
 logger = logging.getLogger(__name__)
 
@@ -69,30 +71,6 @@ class StockRecord:
 
 
 # -- geometry helpers -------------------------------------------------------------------------------------
-def cell_means(points: np.ndarray, keys: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Points grouped by their integer cell ``keys`` (N, k): (mean point per cell (M, 3), cell of each
-    point (N,), points per cell (M,))."""
-    _, inverse, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
-    inverse = inverse.ravel()
-    sums = np.zeros((len(counts), 3))
-    np.add.at(sums, inverse, points)
-    return sums / counts[:, None], inverse, counts
-
-
-def voxel_downsample(points: np.ndarray, voxel: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(voxel centroids (M,3), voxel index of each point (N,), points per voxel (M,))."""
-    return cell_means(points, np.floor(points / voxel).astype(np.int64))
-
-
-def dbscan(points: np.ndarray, eps: float, min_points: int) -> np.ndarray:
-    import open3d as o3d
-
-    if len(points) == 0:
-        return np.zeros(0, np.int64)
-    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.ascontiguousarray(points, dtype=np.float64)))
-    return np.asarray(pc.cluster_dbscan(eps=eps, min_points=min_points, print_progress=False), dtype=np.int64)
-
-
 def row_axis(points: np.ndarray, track: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
     """(origin (3,), horizontal unit direction (3,)) of the row: the camera track's, else the points'."""
     src = track if track is not None and len(track) >= 2 else points

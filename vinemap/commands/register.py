@@ -4,9 +4,12 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Any, cast
+from typing import TYPE_CHECKING, Any, cast
 
 import click
+
+if TYPE_CHECKING:
+    from processing.registration import RegistrationResult
 
 
 @click.command("register")
@@ -72,19 +75,18 @@ def register(reference: Path, target: Path, out: Path, method: str, plot: Path |
         raise click.ClickException(str(err)) from err
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(out.name + ".part")
-    tmp.write_text(json.dumps(result, indent=1))
+    tmp.write_text(json.dumps(result.to_json(), indent=1))
     tmp.replace(out)
     if plot is not None:
         plot_result(result, ref.points, ref.stock_id, tgt.points, tgt.stock_id, plot)
-    matched = sum(t["match"] is not None for t in result["target"])
     click.echo(
-        f"{matched}/{len(result['target'])} target stocks matched onto {len(result['reference'])} reference stocks, "
-        f"{len(result['unmatched_reference'])} reference stocks unmatched, {result['seconds']:.2f} s -> {out}"
+        f"{result.matched()}/{len(result.target)} target stocks matched onto {len(result.reference)} reference "
+        f"stocks, {len(result.unmatched_reference)} reference stocks unmatched, {result.seconds:.2f} s -> {out}"
     )
 
 
 def plot_result(
-    result: dict[str, Any], ref_pts: Any, ref_ids: Any, tgt_pts: Any, tgt_ids: Any, path: Path
+    result: RegistrationResult, ref_pts: Any, ref_ids: Any, tgt_pts: Any, tgt_ids: Any, path: Path
 ) -> Path:
     """Top view in the row's frame (x along the row, y across it, stretched), before and after.
 
