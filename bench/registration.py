@@ -29,7 +29,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from processing.plyio import write_ply  # noqa: E402
-from processing.registration import register  # noqa: E402
+from processing.registration import RegistrationResult, register  # noqa: E402
 from sim.stockrows import Drift, PairTruth, make_pair  # noqa: E402
 
 OFFSETS = (0.0, 2.0, 5.0, 10.0, 15.0)
@@ -51,19 +51,19 @@ def drift_for(seed: int, along: float) -> Drift:
     )
 
 
-def score(result: dict[str, Any], truth: PairTruth) -> dict[str, Any]:
+def score(result: RegistrationResult, truth: PairTruth) -> dict[str, Any]:
     correct, residuals, rmse = 0, [], []
-    for t in result["target"]:
-        want = truth.reference_ids[t["id"]]
-        got = [] if t["match"] is None else [t["match"], *t.get("merged_with", [])]
-        ok = sorted(got) == sorted(want) and (len(want) != 2 or t["status"] == "merged")
+    for t in result.target:
+        want = truth.reference_ids[t.id]
+        got = [] if t.match is None else [t.match, *(t.merged_with or [])]
+        ok = sorted(got) == sorted(want) and (len(want) != 2 or t.status == "merged")
         correct += ok
-        if t["transform"] is not None and want:
-            m = np.array(t["transform"])
-            base = m[:3, :3] @ truth.target_base[t["id"]] + m[:3, 3]
+        if t.transform is not None and want:
+            m = np.array(t.transform)
+            base = m[:3, :3] @ truth.target_base[t.id] + m[:3, 3]
             residuals.append(float(np.linalg.norm(base - truth.reference_base[want[0]])))
-            rmse.append(t["inlier_rmse"])
-    return {"correct": correct, "n": len(result["target"]), "residuals": residuals, "rmse": rmse}
+            rmse.append(t.inlier_rmse)
+    return {"correct": correct, "n": len(result.target), "residuals": residuals, "rmse": rmse}
 
 
 def summarise(runs: list[dict[str, Any]]) -> dict[str, Any]:
@@ -95,7 +95,7 @@ for _ in range(3):  # the first run also pays first-call costs (lazy imports, al
     result = register(ref.points, ref.stock_id, tgt.points, tgt.stock_id, method="global")
     runs.append(round(time.perf_counter() - t, 3))
     cpu.append(round(time.process_time() - c, 3))
-print(json.dumps({"points": [len(ref.points), len(tgt.points)], "stocks": [len(result["reference"]), len(result["target"])],
+print(json.dumps({"points": [len(ref.points), len(tgt.points)], "stocks": [len(result.reference), len(result.target)],
                   "register_first_s": runs[0], "register_median_s": sorted(runs)[1],
                   "cpu_first_s": cpu[0], "cpu_median_s": sorted(cpu)[1], "import_s": round(t1 - t0, 3),
                   "read_ply_s": round(t2 - t1, 3),
@@ -139,7 +139,7 @@ def run_rows(seeds: range, nominal: bool) -> dict[str, dict[float, list[dict[str
                 cpu = time.process_time()
                 result = register(ref.points, ref.stock_id, tgt.points, tgt.stock_id, method=method)  # type: ignore[arg-type]
                 s = score(result, truth)
-                s["seconds"], s["cpu_s"] = result["seconds"], time.process_time() - cpu
+                s["seconds"], s["cpu_s"] = result.seconds, time.process_time() - cpu
                 s["label"] = f"seed {seed} offset {off:g} m"
                 per[method].setdefault(off, []).append(s)
     return per

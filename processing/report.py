@@ -4,7 +4,6 @@ per-stock NDVI along the row), readable offline."""
 from __future__ import annotations
 
 import html
-import json
 from pathlib import Path
 from typing import Any
 
@@ -13,19 +12,28 @@ import numpy as np
 from processing.context import StageContext
 from processing.geo import read_geo
 from processing.ingest import Plan
+from processing.registration.result import RegistrationResult
 
 
 def write(out: Path, plan: Plan, ctx: StageContext, observations: list[dict[str, Any]]) -> Path:
     import matplotlib
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
 
-    geo = read_geo(ctx.acq_dir / "geo.txt")
-    track = geo.xyz()
+    track = read_geo(ctx.acq_dir / "geo.txt").xyz()
     origin = np.round(track[:, :2].mean(axis=0))
     result_path = ctx.stage_dir("register") / "result.json"
-    result = json.loads(result_path.read_text()) if result_path.is_file() else {"target": [], "reference": []}
+    result = RegistrationResult.load(result_path) if result_path.is_file() else RegistrationResult([], [], [])
+    _plot_track(out / "track.png", plan, track, origin)
+    _plot_stocks(out / "stocks.png", result, observations, origin)
+    _plot_ndvi(out / "ndvi.png", observations)
+    path = out / "report.html"
+    path.write_text(_page(plan, observations))
+    return path
+
+
+def _plot_track(path: Path, plan: Plan, track: np.ndarray, origin: np.ndarray) -> None:
+    import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(9, 3.2))
     ax.plot(track[:, 0] - origin[0], track[:, 1] - origin[1], ".-", ms=3, lw=0.8, label="camera track (GNSS)")
@@ -35,12 +43,16 @@ def write(out: Path, plan: Plan, ctx: StageContext, observations: list[dict[str,
     ax.set_title(f"Track of acquisition {plan.acquisition_id} (row {plan.row}), origin {origin[0]:.0f} E {origin[1]:.0f} N")
     ax.legend(loc="best", fontsize=8)
     fig.tight_layout()
-    fig.savefig(out / "track.png", dpi=110)
+    fig.savefig(path, dpi=110)
     plt.close(fig)
 
+
+def _plot_stocks(path: Path, result: RegistrationResult, observations: list[dict[str, Any]], origin: np.ndarray) -> None:
+    import matplotlib.pyplot as plt
+
     fig, ax = plt.subplots(figsize=(9, 3.6))
-    ref = np.array([r["centroid"] for r in result["reference"]]).reshape(-1, 3)
-    tgt = np.array([t["centroid"] for t in result["target"]]).reshape(-1, 3)
+    ref = np.array([r.centroid for r in result.reference]).reshape(-1, 3)
+    tgt = np.array([t.centroid for t in result.target]).reshape(-1, 3)
     if len(ref):
         ax.plot(ref[:, 0] - origin[0], ref[:, 1] - origin[1], "o", mfc="none", color="tab:green", label="reference stocks")
     if len(tgt):
@@ -55,8 +67,12 @@ def write(out: Path, plan: Plan, ctx: StageContext, observations: list[dict[str,
     ax.set_title("Stocks from above, before and after registration")
     ax.legend(loc="best", fontsize=8)
     fig.tight_layout()
-    fig.savefig(out / "stocks.png", dpi=110)
+    fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def _plot_ndvi(path: Path, observations: list[dict[str, Any]]) -> None:
+    import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(9, 3))
     with_ndvi = [o for o in observations if o["ndvi"] is not None and o["stock_id"] is not None]
@@ -69,9 +85,11 @@ def write(out: Path, plan: Plan, ctx: StageContext, observations: list[dict[str,
     ax.set_title("Per-stock NDVI")
     ax.tick_params(axis="x", labelsize=6, rotation=90)
     fig.tight_layout()
-    fig.savefig(out / "ndvi.png", dpi=110)
+    fig.savefig(path, dpi=110)
     plt.close(fig)
 
+
+def _page(plan: Plan, observations: list[dict[str, Any]]) -> str:
     counts: dict[str, int] = {}
     for o in observations:
         counts[o["status"]] = counts.get(o["status"], 0) + 1
@@ -95,9 +113,7 @@ td,th{{border:1px solid #ccc;padding:2px 6px;font-size:13px}}img{{max-width:100%
 <h2>NDVI along the row</h2><img src="ndvi.png" alt="ndvi">
 <h2>Stocks</h2><table><tr><th>stock</th><th>status</th><th>residual (m)</th><th>inlier RMSE (m)</th>
 <th>inliers</th><th>NDVI</th><th>NDRE</th></tr>{rows}</table></body></html>"""
-    path = out / "report.html"
-    path.write_text(page)
-    return path
+    return page
 
 
 def _fmt(v: float | None, digits: int) -> str:

@@ -28,7 +28,7 @@ import logging
 import time
 from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -40,6 +40,7 @@ from processing.odometry import warp_of
 from processing.plyio import write_ply
 from processing.stages.georef import _opencv_dist, read_georef
 from processing.threads import limit_blas
+from processing.twoview import View, _apply_h, _rows, epipolar_distance, fundamental, triangulate_midpoint
 
 logger = logging.getLogger(__name__)
 
@@ -54,32 +55,6 @@ MAX_DEPTH_M = 8.0
 
 class DenseError(StageError):
     """Dense points could not be made."""
-
-
-@dataclass
-class View:
-    name: str
-    K: np.ndarray  # 3x3, OpenCV pixel convention, at the dense resolution
-    R: np.ndarray  # cam_from_world rotation (local frame)
-    t: np.ndarray
-    size: tuple[int, int]  # (width, height) at the dense resolution
-    dist: np.ndarray  # OpenCV distortion (native model), zeros if none
-    sparse: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))  # (N, 3) u, v, depth of its SfM points
-
-    @property
-    def centre(self) -> np.ndarray:
-        return -self.R.T @ self.t
-
-    def project(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(pixels (N,2), depth (N,))."""
-        xc = _rows(X, self.R) + self.t
-        z = xc[:, 2]
-        uv = _rows(xc, self.K)
-        return uv[:, :2] / uv[:, 2:3], z
-
-    def backproject(self, xy: np.ndarray, depth: np.ndarray) -> np.ndarray:
-        rays = _rows(np.column_stack([xy, np.ones(len(xy))]), np.linalg.inv(self.K))
-        return _rows(rays * depth[:, None] - self.t, self.R.T)
 
 
 @dataclass
@@ -112,12 +87,6 @@ class PairPoints:
     depth_a: np.ndarray  # (h, w) depth map of these points on a's grid (nan where none)
     depth_b: np.ndarray  # on b's grid
     rgb: np.ndarray  # (N, 3) uint8 colour in a
-
-
-def _rows(X: np.ndarray, M: np.ndarray) -> np.ndarray:
-    """``X @ M.T`` for tall (N, 3) ``X`` without BLAS: OpenBLAS threads oversubscribe the cores under
-    our own thread pool (measured 1.3 s instead of 0.09 s for one 640x480 warp on a loaded machine)."""
-    return sum(X[:, k : k + 1] * M[:, k] for k in range(X.shape[1]))  # type: ignore[return-value]
 
 
 def _sample(field: np.ndarray, xy: np.ndarray) -> np.ndarray:
@@ -288,40 +257,7 @@ def load_frame(view: View, images: Path, masks: Path | None, plane: tuple[np.nda
     return Frame(view, gray, img, mask, prior_plane(view, mask, plane))
 
 
-# -- geometry ---------------------------------------------------------------------------------------------
-def fundamental(a: View, b: View) -> np.ndarray:
-    R = b.R @ a.R.T
-    t = b.t - R @ a.t
-    tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
-    return np.linalg.inv(b.K).T @ tx @ R @ np.linalg.inv(a.K)
-
-
-def epipolar_distance(F: np.ndarray, xa: np.ndarray, xb: np.ndarray) -> np.ndarray:
-    ha = np.column_stack([xa, np.ones(len(xa))])
-    hb = np.column_stack([xb, np.ones(len(xb))])
-    lines = _rows(ha, F)  # lines in b
-    return np.abs((lines * hb).sum(1)) / np.maximum(np.hypot(lines[:, 0], lines[:, 1]), 1e-12)
-
-
-def triangulate_midpoint(a: View, b: View, xa: np.ndarray, xb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(points (N,3), triangulation angle in degrees (N,)) from two views' pixels."""
-    da = _rows(np.column_stack([xa, np.ones(len(xa))]), a.R.T @ np.linalg.inv(a.K))
-    db = _rows(np.column_stack([xb, np.ones(len(xb))]), b.R.T @ np.linalg.inv(b.K))
-    da /= np.linalg.norm(da, axis=1, keepdims=True)
-    db /= np.linalg.norm(db, axis=1, keepdims=True)
-    ca, cb = a.centre, b.centre
-    w0 = ca - cb
-    bb = (da * db).sum(1)
-    d = _rows(da, w0[None, :])[:, 0]
-    e = _rows(db, w0[None, :])[:, 0]
-    den = np.maximum(1.0 - bb**2, 1e-12)
-    lam = (bb * e - d) / den
-    mu = (e - bb * d) / den
-    X = 0.5 * ((ca + lam[:, None] * da) + (cb + mu[:, None] * db))
-    ang = np.degrees(np.arccos(np.clip(bb, -1.0, 1.0)))
-    return X, ang
-
-
+# -- geometry (two-view: processing.twoview) ---------------------------------------------------------------
 def plane_homography(fa: Frame, b: View) -> np.ndarray:
     """Pixel of a -> pixel of b for points on a's prior plane: ``K_b (R + t n^T / d) K_a^-1``."""
     n, d = fa.plane
@@ -329,11 +265,6 @@ def plane_homography(fa: Frame, b: View) -> np.ndarray:
     t = b.t - R @ fa.view.t
     H = b.K @ (R + np.outer(t, n) / max(d, 0.05)) @ np.linalg.inv(fa.view.K)
     return H / H[2, 2]
-
-
-def _apply_h(H: np.ndarray, xy: np.ndarray) -> np.ndarray:
-    q = _rows(np.column_stack([xy, np.ones(len(xy))]), H)
-    return q[:, :2] / q[:, 2:3]
 
 
 def flow_boxes(mask: np.ndarray, margin: int = 24, min_side: int = 48) -> list[tuple[int, int, int, int]]:
