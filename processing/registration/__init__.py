@@ -18,9 +18,9 @@ The result (``registration.result``) is what ``result.json`` holds (``Registrati
 (one of several target clusters of the same reference stock). ``transform`` is a row-major 4x4 matrix
 mapping the target stock's absolute coordinates onto the reference, null when unmatched. Stocks are listed
 in row order. Methods: ``global`` (ours: exact order-preserving assignment over the whole row, see
-``register_assign``, each assigned element then aligned and confirmed by ICP, see ``register_icp``) and
+``registration.assign``, each assigned element then aligned and confirmed by ICP, see ``registration.icp``) and
 ``paper`` (the baseline: groups of 3 against the previous, current and next reference groups, see
-``register_paper``). ``AssignParams.max_along_m`` / ``max_across_m`` bound the search by the GNSS error
+``registration.paper``). ``AssignParams.max_along_m`` / ``max_across_m`` bound the search by the GNSS error
 (default 16 m / 4 m); a row that is off by more gets few (possibly wrong) matches and a logged warning.
 """
 
