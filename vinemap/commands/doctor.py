@@ -444,8 +444,8 @@ def check_logbook(path: Path) -> Check:
 
 
 def check_model(model: Path | None) -> Check:
-    from processing.detect import DEFAULT_MODEL
     from processing.model_contract import ModelContractError, load_contract
+    from processing.models import DEFAULT_MODEL
 
     path = model or DEFAULT_MODEL
     try:
