@@ -267,3 +267,32 @@ def _initial(db: sqlite_utils.Database) -> None:
     )
     db.table("stock_observations").create_index(["stock_id"])
     db.table("stock_observations").create_index(["acquisition_id"])
+
+
+@migration("0002_stock_views")
+def _stock_views(db: sqlite_utils.Database) -> None:
+    """The best views of each stock in each acquisition, as crops cut by the worker's publish step."""
+    db.table("stock_views").create(
+        {
+            "id": int,
+            "acquisition_id": int,
+            "target_index": int,  # the stock within that acquisition (stock_observations.target_index)
+            "rank": int,  # 1 = the best view of it in that acquisition
+            "capture_id": int,
+            "image_id": int,  # the RGB image the crop is cut from
+            "image_name": str,
+            "score": float,  # share of the stock's points seen (in frame, on its mask, not behind another)
+            "points": int,  # its points projected into that view
+            "box": str,  # JSON [x0, y0, x1, y1]: the crop in the original image's pixels
+            "width": int,  # the crop file's size (it may be scaled down from the box)
+            "height": int,
+            "outline": str,  # JSON [[x, y], ...]: the stock's outline in the crop's pixels
+            "rgb_path": str,  # crop JPEG, relative to the work directory
+            "ndvi_path": str,  # band-aligned NDVI crop PNG, relative to the work directory; null without bands
+            "created_at": str,
+        },
+        pk="id",
+        foreign_keys=[("acquisition_id", "acquisitions", "id")],
+        not_null={"acquisition_id", "target_index", "rank", "rgb_path"},
+    )
+    db.table("stock_views").create_index(["acquisition_id", "target_index"])

@@ -7,7 +7,8 @@ Rows are written in one transaction (all or nothing, and again from scratch when
 - a target's matched stocks take the id of their reference stock; an unmatched one takes the id of a stock
   first seen by an earlier target within ``NEW_STOCK_RADIUS_M`` of it, else a new id; reference stocks it
   did not see are recorded as missing for that date.
-Files (``publish/``): ``stocks.geojson`` (WGS84), ``stocks.csv`` and the report (``processing.report``).
+Files (``publish/``): ``stocks.geojson`` (WGS84), ``stocks.csv``, the report (``processing.report``) and
+each stock's best views as crops (``processing.stock_crops``, cut once), recorded in ``stock_views``.
 """
 
 from __future__ import annotations
@@ -22,10 +23,11 @@ from typing import Any
 
 import numpy as np
 
-from logbook import Logbook
+from logbook import Logbook, stock_views
 from processing.context import MissingInput, StageContext
 from processing.geo import WGS84, read_geo, transform
 from processing.ingest import Plan
+from processing.stock_crops import write as write_crops
 
 logger = logging.getLogger(__name__)
 NEW_STOCK_RADIUS_M = 0.30
@@ -40,9 +42,26 @@ def write_rows(book: Logbook, plan: Plan, ctx: StageContext) -> Path:
     book.submit(lambda conn: _write(conn, plan, result, reflectance, crs)).result()
     reader = book.reader()
     try:
-        return write_files(reader.conn, plan, ctx)
+        out = write_files(reader.conn, plan, ctx)
     finally:
         reader.conn.close()
+    views = write_crops(ctx, out)
+    book.submit(lambda conn: _record_views(conn, plan, views, out)).result()
+    return out
+
+
+def _record_views(conn: sqlite3.Connection, plan: Plan, views: list[dict[str, Any]], out: Path) -> None:
+    """The crops' rows, their files named relative to the work directory (the server's root for them)."""
+    now = dt.datetime.now(dt.UTC).isoformat(timespec="seconds")
+    images = stock_views.rgb_images(conn, plan.acquisition_id)
+    rel = out.relative_to(plan.work_dir.parent).as_posix()
+    rows = []
+    for v in views:
+        image_id, capture_id = images.get(v["image"], (None, None))
+        rows.append({**v, "image_name": v["image"], "image_id": image_id, "capture_id": capture_id,
+                     "box": json.dumps(v["box"]), "outline": json.dumps(v["outline"]), "created_at": now,
+                     "rgb_path": f"{rel}/{v['rgb']}", "ndvi_path": f"{rel}/{v['ndvi']}" if v["ndvi"] else None})
+    stock_views.replace(conn, plan.acquisition_id, rows)
 
 
 def _load(path: Path) -> Any:

@@ -1,6 +1,6 @@
 """The application factory.
 
-``create_app(settings, logbook_path=..., data_dir=..., control_socket=...)`` returns a FastAPI app whose
+``create_app(settings, logbook_path=..., data_dir=..., control_socket=..., work_dir=...)`` returns a FastAPI app whose
 lifespan opens a :class:`~server.context.ServerContext` (a logbook writer for the few changes, pooled
 read-only connections, the capture daemon's control client) and closes it on shutdown. Routes:
 
@@ -54,9 +54,21 @@ API_ROUTERS = (status, acquisitions, captures, images, track, rows, stocks, jobs
 
 
 def create_app(
-    settings: ServerSettings, *, logbook_path: str | Path, data_dir: str | Path, control_socket: str | Path
+    settings: ServerSettings,
+    *,
+    logbook_path: str | Path,
+    data_dir: str | Path,
+    control_socket: str | Path,
+    work_dir: str | Path | None = None,
 ) -> FastAPI:
-    ctx = ServerContext(settings, Path(logbook_path), Path(data_dir), Path(control_socket))
+    """``work_dir``: the worker's outputs, for acquisition reports and stock crops (None: those answer 404)."""
+    ctx = ServerContext(
+        settings,
+        Path(logbook_path),
+        Path(data_dir),
+        Path(control_socket),
+        Path(work_dir) if work_dir else None,
+    )
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:

@@ -77,6 +77,7 @@ class ServerContext:
     logbook_path: Path
     data_dir: Path
     control_socket: Path
+    work_dir: Path | None = None  # the worker's stage outputs (reports, stock crops); None: not served
     writer: Logbook | None = field(default=None, init=False)
     readers: ReaderPool | None = field(default=None, init=False)
     _opened: int = field(default=0, init=False, repr=False)
@@ -85,6 +86,7 @@ class ServerContext:
         self.logbook_path = Path(self.logbook_path)
         self.data_dir = Path(self.data_dir)
         self.control_socket = Path(self.control_socket)
+        self.work_dir = Path(self.work_dir) if self.work_dir is not None else None
 
     def open(self) -> None:
         """Open the logbook; nested opens (several lifespans of one app, as test clients do) share it."""
@@ -140,17 +142,27 @@ class ServerContext:
         Paths come from the logbook, never from a request; even so an absolute path, ``..`` or a symlink
         leading out of the data directory is refused (404) before anything is opened.
         """
-        if not relative:
-            raise ApiError(404, "no file recorded")
-        root = self.data_dir.resolve()
-        try:
-            candidate = (root / relative).resolve(strict=True)
-        except (OSError, RuntimeError, ValueError) as err:
-            raise ApiError(404, "file not found") from err
-        if not candidate.is_relative_to(root) or not candidate.is_file():
-            logger.warning("refused file outside the data directory or not a file: %r", relative)
-            raise ApiError(404, "file not found")
-        return candidate
+        return _file_under(self.data_dir, relative)
+
+    def work_file(self, relative: str | None) -> Path:
+        """The same for a path relative to the worker's directory (reports, stock crops)."""
+        if self.work_dir is None:
+            raise ApiError(404, "the worker's files are not served here (no work directory configured)")
+        return _file_under(self.work_dir, relative)
+
+
+def _file_under(root_dir: Path, relative: str | None) -> Path:
+    if not relative:
+        raise ApiError(404, "no file recorded")
+    root = root_dir.resolve()
+    try:
+        candidate = (root / relative).resolve(strict=True)
+    except (OSError, RuntimeError, ValueError) as err:
+        raise ApiError(404, "file not found") from err
+    if not candidate.is_relative_to(root) or not candidate.is_file():
+        logger.warning("refused file outside %s or not a file: %r", root, relative)
+        raise ApiError(404, "file not found")
+    return candidate
 
 
 def control_error(err: ControlError) -> ApiError:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import base64
 import logging
 import os
 import re
@@ -17,6 +18,7 @@ logger = logging.getLogger(__name__)
 
 MAX_RANGES = 100
 _DIGITS = re.compile(r"[0-9]{1,19}")
+_IMG_SRC = re.compile(r'src="([A-Za-z0-9_-]{1,64}\.png)"')
 ByteRange = tuple[int, int]  # [start, end)
 
 
@@ -134,3 +136,17 @@ def render_thumbnail(data: bytes, size: int) -> bytes:
     if not ok:
         raise ThumbnailError("JPEG encoding failed")
     return bytes(buf.tobytes())
+
+
+def inline_images(page: str, folder: Path) -> str:
+    """An HTML page whose ``src="name.png"`` plots beside it in ``folder`` become data URIs, so the page
+    stands alone in a browser that fetched it with a token (its relative links would fetch without one).
+    Only plain names are looked up, never a path."""
+
+    def data_uri(match: re.Match[str]) -> str:
+        path = folder / match.group(1)
+        if not path.is_file():
+            return match.group(0)
+        return f'src="data:image/png;base64,{base64.b64encode(path.read_bytes()).decode()}"'
+
+    return _IMG_SRC.sub(data_uri, page)

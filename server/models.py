@@ -512,3 +512,53 @@ class ImagePage(Page[Image]):
 
 class JobPage(Page[Job]):
     """A page of jobs."""
+
+
+# -- stock crops ------------------------------------------------------------------------------------------
+class StockImage(Model):
+    """One of the best views of a stock on one date: a crop of the original RGB around its points."""
+
+    id: int = Field(description="View id.")
+    acquisition_id: int = Field(description="The acquisition (date) it was seen in.")
+    observed_at: str | None = Field(default=None, description="When that acquisition started (ISO UTC).")
+    acquisition_role: str | None = Field(default=None, description="reference or target.")
+    observation_status: str | None = Field(default=None, description="The stock's status on that date.")
+    rank: int = Field(description="1 = the best view of the stock in that acquisition.")
+    capture_id: int | None = Field(default=None, description="The capture the RGB image belongs to.")
+    capture_seq: int | None = Field(default=None, description="Its number within the acquisition.")
+    captured_at: str | None = Field(default=None, description="Trigger time of the capture (ISO UTC).")
+    image_id: int | None = Field(default=None, description="The RGB image the crop is cut from.")
+    image_name: str | None = Field(default=None, description="Its file name.")
+    score: float | None = Field(default=None, description="Share of the stock's points seen in this view.")
+    points: int | None = Field(default=None, description="The stock's points projected inside the frame.")
+    box: list[int] | None = Field(
+        default=None, description="[x0, y0, x1, y1]: the crop in the image's pixels."
+    )
+    width: int | None = Field(default=None, description="Crop width in pixels (may be scaled down from box).")
+    height: int | None = Field(default=None, description="Crop height in pixels.")
+    outline: list[list[float]] = Field(description="The stock's outline in the crop's pixels, [[x, y], ...].")
+    rgb_url: str = Field(description="The RGB crop (JPEG).")
+    ndvi_url: str | None = Field(
+        default=None, description="The band-aligned NDVI crop (PNG); null without bands."
+    )
+
+    @classmethod
+    def from_record(cls, rec: dict[str, Any]) -> StockImage:
+        box = _json_value(rec.get("box"))
+        outline = _json_value(rec.get("outline"))
+        base = f"/api/v1/stocks/{rec['stock_id']}/images/{rec['id']}"
+        return cls.model_validate({
+            **rec,
+            "box": box if isinstance(box, list) and len(box) == 4 and all(_finite(v) for v in box) else None,
+            "outline": [p for p in outline if isinstance(p, list) and len(p) == 2 and all(_finite(v) for v in p)]
+            if isinstance(outline, list) else [],
+            "rgb_url": f"{base}/rgb",
+            "ndvi_url": f"{base}/ndvi" if rec.get("ndvi_path") else None,
+        })  # fmt: skip
+
+
+class StockImages(Model):
+    """A stock's crops, oldest date first and best view first within a date; empty when none were made."""
+
+    stock_id: int = Field(description="Persistent stock id.")
+    items: list[StockImage] = Field(description="Its views.")

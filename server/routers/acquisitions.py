@@ -1,4 +1,5 @@
-"""Acquisitions: list and one (office), start and stop a row (driver), promote to reference (admin)."""
+"""Acquisitions: list and one (office), its report, start and stop a row (driver), promote to reference
+(admin)."""
 
 from __future__ import annotations
 
@@ -6,6 +7,7 @@ import logging
 from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, Body, Query
+from fastapi.responses import HTMLResponse
 
 from capture.control import ControlError
 from logbook import LogbookError
@@ -13,6 +15,7 @@ from logbook import api_queries as q
 from server.auth import CanControl, CanRead, IsAdmin
 from server.context import Ctx, Reader, control_error
 from server.errors import ERROR_RESPONSES, ApiError, ErrorResponse
+from server.files import inline_images
 from server.models import Acquisition, AcquisitionPage, ControlReply, PromoteResult, StartRequest
 from server.routers.common import Limit, Offset, Since, Until, id_path, not_found, now_text, utc_text
 
@@ -52,6 +55,30 @@ def get_acquisition(
     if rec is None:
         raise not_found("acquisition", acquisition_id)
     return Acquisition.from_record(rec)
+
+
+REPORT = "publish/report.html"  # the worker's report, below the acquisition's work folder (its uuid)
+_REPORT_CSP = "default-src 'none'; img-src data:; style-src 'unsafe-inline'; frame-ancestors 'none'"
+
+
+@router.get(
+    "/{acquisition_id}/report",
+    response_class=HTMLResponse,
+    responses={200: {"description": "The report, its plots inlined.", "content": {"text/html": {}}}},
+    summary="The processing report of an acquisition (HTML, one self-contained page)",
+)
+def get_report(
+    _: CanRead, ctx: Ctx, conn: Reader, acquisition_id: Annotated[int, id_path("Acquisition")]
+) -> HTMLResponse:
+    rec = q.get_acquisition(conn, acquisition_id)
+    if rec is None:
+        raise not_found("acquisition", acquisition_id)
+    try:
+        path = ctx.work_file(f"{rec['uuid']}/{REPORT}")
+    except ApiError as err:
+        raise ApiError(404, f"acquisition {acquisition_id} has no report yet", code="no_report") from err
+    page = inline_images(path.read_text(encoding="utf-8"), path.parent)
+    return HTMLResponse(page, headers={"Content-Security-Policy": _REPORT_CSP, "Cache-Control": "no-cache"})
 
 
 @router.post("/start", response_model=ControlReply, responses=_DAEMON_ERRORS, summary="Start recording a row")

@@ -1,17 +1,25 @@
-"""Stocks: persistent vine stocks as GeoJSON, one stock, and its history across acquisitions."""
+"""Stocks: persistent vine stocks as GeoJSON, one stock, its history across acquisitions and its crops."""
 
 from __future__ import annotations
 
-from typing import Annotated
+from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, Query
-from fastapi.responses import Response
+from fastapi.responses import FileResponse, Response
 
 from logbook import api_queries as q
+from logbook import stock_views
 from server.auth import CanRead
-from server.context import Reader
+from server.context import Ctx, Reader
 from server.errors import ERROR_RESPONSES
-from server.models import StockCollection, StockFeature, StockHistory, StockObservation
+from server.models import (
+    StockCollection,
+    StockFeature,
+    StockHistory,
+    StockImage,
+    StockImages,
+    StockObservation,
+)
 from server.routers.common import MAX_ID, Limit, Offset, id_path, model_response, not_found, stock_feature
 
 router = APIRouter(prefix="/stocks", tags=["stocks"], responses=ERROR_RESPONSES)
@@ -51,3 +59,43 @@ def stock_history(_: CanRead, conn: Reader, stock_id: Annotated[int, id_path("St
         raise not_found("stock", stock_id)
     observations = [StockObservation.from_record(r) for r in q.stock_history(conn, stock_id)]
     return StockHistory(stock=stock_feature(rec), observations=observations)
+
+
+@router.get("/{stock_id}/images", response_model=StockImages, summary="A stock's best views per date (crops)")
+def stock_images(_: CanRead, conn: Reader, stock_id: Annotated[int, id_path("Stock")]) -> StockImages:
+    if q.get_stock(conn, stock_id) is None:
+        raise not_found("stock", stock_id)
+    items = [StockImage.from_record(r) for r in stock_views.of_stock(conn, stock_id)]
+    return StockImages(stock_id=stock_id, items=items)
+
+
+_CROP_TYPES = {"rgb": ("rgb_path", "image/jpeg"), "ndvi": ("ndvi_path", "image/png")}
+_CROP_RESPONSES: dict[int | str, dict[str, Any]] = {
+    200: {
+        "description": "The crop: JPEG (rgb) or PNG (ndvi).",
+        "content": {t: {"schema": {"type": "string", "format": "binary"}} for _, t in _CROP_TYPES.values()},
+    }
+}
+
+
+@router.get(
+    "/{stock_id}/images/{view_id}/{kind}",
+    response_class=Response,
+    response_model=None,
+    responses=_CROP_RESPONSES,
+    summary="One crop file (made once by the worker)",
+)
+def stock_image_file(
+    _: CanRead,
+    ctx: Ctx,
+    conn: Reader,
+    stock_id: Annotated[int, id_path("Stock")],
+    view_id: Annotated[int, id_path("View")],
+    kind: Literal["rgb", "ndvi"],
+) -> Response:
+    rec = stock_views.one(conn, stock_id, view_id)
+    if rec is None:
+        raise not_found(f"view of stock {stock_id}", view_id)
+    column, media_type = _CROP_TYPES[kind]
+    path = ctx.work_file(rec[column])
+    return FileResponse(path, media_type=media_type, headers={"Cache-Control": "private, max-age=3600"})

@@ -1,4 +1,5 @@
-// The office page: rows, their acquisitions with job progress, the row's stocks from above, a stock's history.
+// The office page: rows, their acquisitions with job progress and reports, the block map (every row's stocks
+// from above), a stock's card (its crops per date, NDVI and trunk diameter over time, its history).
 "use strict";
 
 (() => {
@@ -7,13 +8,14 @@
     matched: "#2e7d32", active: "#2e7d32", new: "#1565c0", unmatched: "#1565c0", missing: "#c62828",
     dead: "#1d1d1b", merged: "#ef6c00", fragment: "#9e9e9e",
   };
-  const view = { row: null, acquisition: null, stocks: [], drawn: [], selected: null };
+  const view = { row: null, acquisition: null, block: [], blockKey: "", rows: [], selected: null, urls: [] };
 
   function message(text) { $("message").textContent = text || ""; }
 
   // -- rows -------------------------------------------------------------------------------------------
   async function loadRows() {
     const rows = await VM.api("/api/v1/rows");
+    view.rows = rows.features;
     const list = $("row-list");
     list.replaceChildren();
     for (const f of rows.features) {
@@ -33,7 +35,25 @@
     view.selected = null;
     for (const li of $("row-list").children) li.classList.toggle("selected", li.dataset.row === name);
     $("acq-title").textContent = "Acquisitions of row " + name;
-    await Promise.all([loadAcquisitions(), loadStocks()]);
+    await Promise.all([loadAcquisitions(), loadBlock()]);
+  }
+
+  // The report opens in a new tab from a blob: a plain link could not carry the token.
+  function reportButton(id) {
+    const b = VM.el("button", { type: "button", class: "link report", "data-report": String(id) }, "report");
+    b.addEventListener("click", async (ev) => {
+      ev.stopPropagation();
+      const tab = window.open("", "_blank"); // opened in the click itself, so no popup blocker stops it
+      try {
+        const blob = await VM.api("/api/v1/acquisitions/" + id + "/report");
+        const url = URL.createObjectURL(blob);
+        if (tab) tab.location = url; else window.location = url;
+      } catch (err) {
+        if (tab) tab.close();
+        message(err.message);
+      }
+    });
+    return b;
   }
 
   // -- acquisitions and their jobs ----------------------------------------------------------------------
@@ -55,116 +75,100 @@
         VM.el("td", {}, a.captures),
         VM.el("td", {}, a.images_downloaded + "/" + a.images),
         VM.el("td", {}, a.gnss_grade || ""),
-        VM.el("td", {}, job ? bar : "", jobText));
+        VM.el("td", {}, job ? bar : "", jobText),
+        VM.el("td", {}, job && job.state === "done" ? reportButton(a.id) : ""));
       if (a.id === view.acquisition) tr.classList.add("selected");
       tr.addEventListener("click", () => {
         view.acquisition = view.acquisition === a.id ? null : a.id;
         loadAcquisitions();
-        loadStocks();
+        loadBlock();
       });
       body.append(tr);
     }
   }
 
-  // -- the row's stocks from above --------------------------------------------------------------------
-  async function loadStocks() {
-    if (view.row === null) return;
-    let url = "/api/v1/rows/" + encodeURIComponent(view.row) + "/stocks";
-    if (view.acquisition !== null) url += "?acquisition_id=" + view.acquisition;
-    const fc = await VM.api(url);
-    view.stocks = fc.features.filter((f) => f.properties.x !== null && f.properties.y !== null);
-    $("map-title").textContent = "Stocks of row " + view.row;
-    $("map-info").textContent = view.stocks.length + " stocks · "
-      + (view.acquisition !== null ? "acquisition " + view.acquisition : "latest observation of each");
-    draw();
+  // -- the block map ------------------------------------------------------------------------------------
+  // Every persistent stock with its latest observation; the selected acquisition's view of its own row.
+  async function loadBlock() {
+    const features = [];
+    for (let offset = 0; ; offset += 1000) {
+      const page = await VM.api("/api/v1/stocks?limit=1000&offset=" + offset);
+      features.push(...page.features);
+      if (!page.features.length || features.length >= page.total) break;
+    }
+    let shown = features;
+    if (view.acquisition !== null && view.row !== null) {
+      const fc = await VM.api("/api/v1/rows/" + encodeURIComponent(view.row) + "/stocks?acquisition_id=" + view.acquisition);
+      shown = features.filter((f) => f.properties.row !== view.row).concat(fc.features);
+    }
+    const key = JSON.stringify(shown);
+    if (key === view.blockKey) return; // unchanged: keep the drawing (and what the user points at)
+    view.blockKey = key;
+    view.block = shown;
+    const hasDiameter = shown.some((f) => diameterOf(f.properties) !== null);
+    $("colour-by").querySelector("option[value=diameter]").classList.toggle("hidden", !hasDiameter);
+    drawBlock();
   }
 
-  function ndviColour(v) {
-    if (v === null || v === undefined) return "#bdbdbd";
-    const t = Math.max(0, Math.min(1, (v - 0.2) / 0.6)); // 0.2 red .. 0.5 yellow .. 0.8 green
+  function diameterOf(p) {
+    const v = p.diameter_m ?? (p.reflectance ? p.reflectance.diameter_m : undefined);
+    return Number.isFinite(v) ? v : null;
+  }
+
+  function rampColour(t) { // 0 red .. 0.5 yellow .. 1 green
+    if (t === null || !Number.isFinite(t)) return "#bdbdbd";
+    t = Math.max(0, Math.min(1, t));
     const r = t < 0.5 ? 220 : Math.round(220 - (t - 0.5) * 2 * 174);
     const g = t < 0.5 ? Math.round(60 + t * 2 * 150) : Math.round(210 - (t - 0.5) * 2 * 85);
     return "rgb(" + r + "," + g + ",50)";
   }
 
-  function colourOf(f) {
-    const p = f.properties;
-    if ($("colour-by").value === "ndvi") return ndviColour(p.ndvi);
-    const key = p.observation_status || p.status;
-    return STATUS_COLOURS[key] || "#9e9e9e";
+  function ndviColour(v) { return rampColour(v === null || v === undefined ? null : (v - 0.2) / 0.6); }
+
+  function diameterRange() {
+    const ds = view.block.map((f) => diameterOf(f.properties)).filter((d) => d !== null);
+    return ds.length ? [Math.min(...ds), Math.max(...ds)] : [0, 1];
   }
 
-  function draw() {
-    const canvas = $("map");
-    const dpr = window.devicePixelRatio || 1;
-    const w = canvas.clientWidth, h = canvas.clientHeight;
-    canvas.width = Math.round(w * dpr);
-    canvas.height = Math.round(h * dpr);
-    const ctx = canvas.getContext("2d");
-    ctx.setTransform(dpr, 0, 0, dpr, 0, 0);
-    ctx.clearRect(0, 0, w, h);
-    view.drawn = [];
-    const stocks = view.stocks;
-    if (!stocks.length) {
-      ctx.fillStyle = "#6b6a64";
-      ctx.fillText("No stocks mapped in this row yet.", 16, 24);
-      legend();
-      return;
+  function colourOf(f) {
+    const p = f.properties;
+    const by = $("colour-by").value;
+    if (by === "ndvi") return ndviColour(p.ndvi);
+    if (by === "diameter") {
+      const d = diameterOf(p), [lo, hi] = diameterRange();
+      return rampColour(d === null ? null : (hi > lo ? (d - lo) / (hi - lo) : 0.5));
     }
-    // Rotate so the row runs left to right: its axis from the first to the last stock by ordinal.
-    const byOrdinal = stocks.filter((f) => f.properties.ordinal !== null)
-      .sort((a, b) => a.properties.ordinal - b.properties.ordinal);
-    const ends = byOrdinal.length >= 2 ? [byOrdinal[0], byOrdinal[byOrdinal.length - 1]] : [stocks[0], stocks[stocks.length - 1]];
-    const x0 = ends[0].properties.x, y0 = ends[0].properties.y;
-    let angle = Math.atan2(ends[1].properties.y - y0, ends[1].properties.x - x0);
-    if (!isFinite(angle)) angle = 0;
-    const cos = Math.cos(-angle), sin = Math.sin(-angle);
-    const local = stocks.map((f) => {
-      const dx = f.properties.x - x0, dy = f.properties.y - y0;
-      return { f, u: dx * cos - dy * sin, v: dx * sin + dy * cos };
+    return STATUS_COLOURS[p.observation_status || p.status] || "#9e9e9e";
+  }
+
+  function drawBlock() {
+    const drawn = BlockMap.draw($("block-map"), view.block, {
+      colourOf, selected: view.selected,
+      onPick: (f) => (f.id === null ? showUnmatched(f) : showStock(f.id)),
     });
-    const us = local.map((p) => p.u), vs = local.map((p) => p.v);
-    const umin = Math.min(...us), umax = Math.max(...us);
-    const vmin = Math.min(...vs, -1), vmax = Math.max(...vs, 1);
-    const margin = 24;
-    const scale = Math.min((w - 2 * margin) / Math.max(umax - umin, 1e-3), (h - 2 * margin) / Math.max(vmax - vmin, 1e-3));
-    const px = (u) => margin + (u - umin) * scale;
-    const py = (v) => h / 2 - (v - (vmin + vmax) / 2) * scale;
-    // the row line and a metre scale
-    ctx.strokeStyle = "#d9d4c7";
-    ctx.lineWidth = 2;
-    ctx.beginPath();
-    ctx.moveTo(px(umin), py(0));
-    ctx.lineTo(px(umax), py(0));
-    ctx.stroke();
-    ctx.fillStyle = "#6b6a64";
-    ctx.font = "12px system-ui, sans-serif";
-    ctx.fillRect(margin, h - 10, scale, 2);
-    ctx.fillText("1 m", margin, h - 14);
-    const r = Math.max(4, Math.min(10, scale * 0.25));
-    for (const p of local) {
-      const cx = px(p.u), cy = py(p.v);
-      ctx.beginPath();
-      ctx.arc(cx, cy, r, 0, 2 * Math.PI);
-      ctx.fillStyle = colourOf(p.f);
-      ctx.fill();
-      if (view.selected !== null && p.f.id === view.selected) {
-        ctx.lineWidth = 3;
-        ctx.strokeStyle = "#1d1d1b";
-        ctx.stroke();
-      }
-      view.drawn.push({ f: p.f, cx, cy, r });
-    }
+    const rows = new Set(view.block.map((f) => f.properties.row)).size;
+    const crs = (view.rows.find((r) => r.properties.crs) || { properties: {} }).properties.crs;
+    $("map-info").textContent = drawn.stocks + " stocks in " + rows + " row(s) · plan view, north up"
+      + (crs ? " · metres in " + crs : "")
+      + (view.acquisition !== null ? " · row " + view.row + " as seen by acquisition " + view.acquisition : "");
     legend();
   }
 
   function legend() {
     const box = $("legend");
     box.replaceChildren();
-    const items = $("colour-by").value === "ndvi"
-      ? [["NDVI 0.2", ndviColour(0.2)], ["0.5", ndviColour(0.5)], ["0.8", ndviColour(0.8)], ["none", ndviColour(null)]]
-      : [["matched", STATUS_COLOURS.matched], ["new", STATUS_COLOURS.new], ["missing", STATUS_COLOURS.missing],
-         ["merged", STATUS_COLOURS.merged], ["fragment", STATUS_COLOURS.fragment]];
+    const by = $("colour-by").value;
+    let items;
+    if (by === "ndvi") {
+      items = [["NDVI 0.2", ndviColour(0.2)], ["0.5", ndviColour(0.5)], ["0.8", ndviColour(0.8)], ["none", ndviColour(null)]];
+    } else if (by === "diameter") {
+      const [lo, hi] = diameterRange();
+      items = [["diameter " + fmt(lo * 100, 1) + " cm", rampColour(0)], [fmt(hi * 100, 1) + " cm", rampColour(1)],
+        ["none", rampColour(null)]];
+    } else {
+      items = [["matched", STATUS_COLOURS.matched], ["new", STATUS_COLOURS.new], ["missing", STATUS_COLOURS.missing],
+        ["merged", STATUS_COLOURS.merged], ["fragment", STATUS_COLOURS.fragment]];
+    }
     for (const [label, colour] of items) {
       const dot = VM.el("i");
       dot.style.background = colour;
@@ -172,44 +176,108 @@
     }
   }
 
-  function pick(ev) {
-    const rect = $("map").getBoundingClientRect();
-    const x = ev.clientX - rect.left, y = ev.clientY - rect.top;
-    let best = null, bestD = Infinity;
-    for (const d of view.drawn) {
-      const dist = Math.hypot(d.cx - x, d.cy - y);
-      if (dist < bestD) { best = d; bestD = dist; }
-    }
-    if (best === null || bestD > best.r + 8) return;
-    if (best.f.id === null) {
-      showUnmatched(best.f);
-    } else {
-      showHistory(best.f.id);
-    }
-  }
-
-  // -- a stock's history ------------------------------------------------------------------------------
+  // -- a stock's card ---------------------------------------------------------------------------------
   function fmt(v, digits) { return v === null || v === undefined ? "–" : Number(v).toFixed(digits); }
+  function day(iso) { return iso ? new Date(iso).toLocaleDateString() : "?"; }
+
+  function clearCard() {
+    for (const url of view.urls) URL.revokeObjectURL(url);
+    view.urls = [];
+    $("crops").replaceChildren();
+    $("stock-status").classList.add("hidden");
+    $("history").classList.add("hidden");
+    $("ndvi-figure").classList.add("hidden");
+    $("diameter-figure").classList.add("hidden");
+  }
 
   function showUnmatched(f) {
     view.selected = null;
-    draw();
+    drawBlock();
+    clearCard();
     $("stock-title").textContent = "Unmatched stock (new in acquisition " + f.properties.acquisition_id + ")";
     $("stock-hint").textContent = "Not matched to any stock of the reference: no history yet.";
-    $("history").classList.add("hidden");
-    $("history-chart").classList.add("hidden");
   }
 
-  async function showHistory(stockId) {
+  // Its status now, and since when: the first date of the latest run of that same status.
+  function statusLine(observations) {
+    const seen = observations.filter((o) => o.status);
+    if (!seen.length) return "no observation yet";
+    const now = seen[seen.length - 1].status;
+    let i = seen.length - 1;
+    while (i > 0 && seen[i - 1].status === now) i--;
+    const before = i > 0 ? " (was " + seen[i - 1].status + " on " + day(seen[i - 1].observed_at) + ")" : "";
+    return now + " since " + day(seen[i].observed_at) + before;
+  }
+
+  async function showStock(stockId) {
     view.selected = stockId;
-    draw();
-    const h = await VM.api("/api/v1/stocks/" + stockId + "/history");
+    drawBlock();
+    const [h, images] = await Promise.all([
+      VM.api("/api/v1/stocks/" + stockId + "/history"), VM.api("/api/v1/stocks/" + stockId + "/images")]);
+    if (view.selected !== stockId) return; // another stock was clicked meanwhile
+    clearCard();
     const p = h.stock.properties;
-    $("stock-title").textContent = "Stock " + stockId + " · row " + p.row + " · #" + p.ordinal + " · " + p.status;
-    $("stock-hint").textContent = h.observations.length + " observation(s)";
+    $("stock-title").textContent = "Stock " + stockId + " · row " + p.row + (p.ordinal !== null ? " · #" + p.ordinal : "")
+      + " · " + p.status;
+    $("stock-hint").textContent = h.observations.length + " observation(s), " + images.items.length + " view(s)";
+    $("stock-status").textContent = "Status: " + statusLine(h.observations);
+    $("stock-status").classList.remove("hidden");
+    await showCrops(images.items);
+    historyTable(h.observations);
+    chart($("ndvi-figure"), $("history-chart"), h.observations, (o) => o.ndvi, [0, 1], 1);
+    chart($("diameter-figure"), $("diameter-chart"), h.observations, (o) => diameterOf(o), null, 100);
+  }
+
+  // Crops per date side by side, best view first; the stock's outline drawn over each.
+  async function showCrops(items) {
+    const box = $("crops");
+    const dates = new Map();
+    for (const v of items) {
+      if (!dates.has(v.acquisition_id)) dates.set(v.acquisition_id, []);
+      dates.get(v.acquisition_id).push(v);
+    }
+    if (!dates.size) box.append(VM.el("p", { class: "muted" }, "No crops of this stock."));
+    const loads = [];
+    for (const [acq, views] of dates) {
+      const first = views[0];
+      const col = VM.el("figure", { class: "crop-date", "data-acquisition": String(acq) },
+        VM.el("figcaption", {}, VM.el("b", {}, day(first.observed_at)), " · " + (first.acquisition_role || "")
+          + " · " + (first.observation_status || "")));
+      for (const v of views) {
+        const tile = VM.el("div", { class: "crop-views" }, cropImage(v, v.rgb_url, "rgb", loads));
+        if (v.ndvi_url) tile.append(cropImage(v, v.ndvi_url, "ndvi", loads));
+        col.append(tile, VM.el("div", { class: "muted crop-caption" },
+          "capture " + (v.capture_seq ?? v.capture_id ?? "?") + " · " + (v.image_name || "") + " · "
+          + Math.round((v.score || 0) * 100) + "% of its points seen"));
+      }
+      box.append(col);
+    }
+    await Promise.all(loads);
+  }
+
+  function cropImage(v, url, kind, loads) {
+    const wrap = VM.el("div", { class: "crop " + kind, "data-view": String(v.id) });
+    const img = VM.el("img", { alt: kind + " crop of stock, view " + v.id, width: v.width, height: v.height });
+    const ns = "http://www.w3.org/2000/svg";
+    const svg = document.createElementNS(ns, "svg");
+    svg.setAttribute("viewBox", "0 0 " + v.width + " " + v.height);
+    svg.setAttribute("class", "outline");
+    const poly = document.createElementNS(ns, "polygon");
+    poly.setAttribute("points", v.outline.map((q) => q[0] + "," + q[1]).join(" "));
+    svg.append(poly);
+    wrap.append(img, svg);
+    loads.push(VM.api(url).then((blob) => {
+      const src = URL.createObjectURL(blob);
+      view.urls.push(src);
+      return new Promise((resolve) => { img.onload = resolve; img.onerror = resolve; img.src = src; });
+    }).catch((err) => message(err.message)));
+    return wrap;
+  }
+
+  function historyTable(observations) {
     const body = $("history-body");
     body.replaceChildren();
-    for (const o of h.observations) {
+    for (const o of observations) {
       body.append(VM.el("tr", {},
         VM.el("td", {}, VM.when(o.observed_at)), VM.el("td", {}, o.acquisition_role || ""),
         VM.el("td", {}, o.status || ""), VM.el("td", {}, fmt(o.ndvi, 3)), VM.el("td", {}, fmt(o.ndre, 3)),
@@ -218,14 +286,15 @@
         VM.el("td", {}, o.inliers === null ? "–" : o.inliers)));
     }
     $("history").classList.remove("hidden");
-    chart(h.observations);
   }
 
-  function chart(observations) {
-    const canvas = $("history-chart");
-    const points = observations.filter((o) => o.ndvi !== null);
-    canvas.classList.toggle("hidden", points.length === 0);
+  // A value over time (one point per dated observation that has it); hidden when none has.
+  function chart(figure, canvas, observations, valueOf, range, factor) {
+    const points = observations.map((o) => ({ o, v: valueOf(o) })).filter((p) => p.v !== null && p.v !== undefined);
+    figure.classList.toggle("hidden", points.length === 0);
     if (!points.length) return;
+    const values = points.map((p) => p.v * factor);
+    const [lo, hi] = range || [Math.min(...values) * 0.9, Math.max(...values) * 1.1 || 1];
     const dpr = window.devicePixelRatio || 1;
     const w = canvas.clientWidth, h = canvas.clientHeight;
     canvas.width = Math.round(w * dpr);
@@ -235,40 +304,43 @@
     ctx.clearRect(0, 0, w, h);
     const pad = 28;
     const x = (i) => pad + (points.length === 1 ? (w - 2 * pad) / 2 : i * (w - 2 * pad) / (points.length - 1));
-    const y = (v) => h - pad - Math.max(0, Math.min(1, v)) * (h - 2 * pad);
+    const y = (v) => h - pad - Math.max(0, Math.min(1, (v - lo) / (hi - lo || 1))) * (h - 2 * pad);
     ctx.strokeStyle = "#d9d4c7";
     ctx.fillStyle = "#6b6a64";
     ctx.font = "11px system-ui, sans-serif";
-    for (const v of [0, 0.5, 1]) {
+    for (const v of [lo, (lo + hi) / 2, hi]) {
       ctx.beginPath(); ctx.moveTo(pad, y(v)); ctx.lineTo(w - pad, y(v)); ctx.stroke();
-      ctx.fillText(v.toFixed(1), 2, y(v) + 4);
+      ctx.fillText(v.toFixed(hi - lo < 5 ? 2 : 0), 2, y(v) + 4);
     }
     ctx.strokeStyle = "#2e7d32";
     ctx.lineWidth = 2;
     ctx.beginPath();
-    points.forEach((o, i) => (i ? ctx.lineTo(x(i), y(o.ndvi)) : ctx.moveTo(x(i), y(o.ndvi))));
+    values.forEach((v, i) => (i ? ctx.lineTo(x(i), y(v)) : ctx.moveTo(x(i), y(v))));
     ctx.stroke();
-    points.forEach((o, i) => {
-      ctx.beginPath(); ctx.arc(x(i), y(o.ndvi), 4, 0, 2 * Math.PI); ctx.fillStyle = "#2e7d32"; ctx.fill();
+    values.forEach((v, i) => {
+      ctx.beginPath(); ctx.arc(x(i), y(v), 4, 0, 2 * Math.PI); ctx.fillStyle = "#2e7d32"; ctx.fill();
       ctx.fillStyle = "#6b6a64";
-      ctx.fillText(new Date(o.observed_at).toLocaleDateString(), x(i) - 28, h - 8);
+      ctx.fillText(day(points[i].o.observed_at), x(i) - 28, h - 8);
     });
   }
 
   async function refresh() {
     try {
       await loadRows();
-      await loadAcquisitions();
+      await Promise.all([loadAcquisitions(), loadBlock()]);
       message("");
     } catch (err) {
       message(err.message);
     }
   }
 
-  $("map").addEventListener("click", (ev) => pick(ev));
-  $("colour-by").addEventListener("change", draw);
-  // redraw whenever the canvas changes size (window, layout filling in), so stocks stay round and clickable
-  new ResizeObserver(() => draw()).observe($("map"));
+  $("colour-by").addEventListener("change", drawBlock);
+  // redraw when the map's width changes (window, layout filling in): its height and dot sizes follow it
+  let mapWidth = 0;
+  new ResizeObserver(() => {
+    const w = $("block-map").clientWidth;
+    if (w !== mapWidth) { mapWidth = w; drawBlock(); }
+  }).observe($("block-map"));
   let polling = false;
   VM.setup(() => {
     refresh();

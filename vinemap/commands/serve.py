@@ -84,6 +84,7 @@ def serve(host: str | None, port: int | None) -> None:
         logbook_path=effective.logbook.path,
         data_dir=effective.capture.data_dir,
         control_socket=effective.capture.socket,
+        work_dir=effective.processing.work_dir,
     )
     scheme = "https" if "ssl_certfile" in options else "http"
     click.echo(
