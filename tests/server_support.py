@@ -49,7 +49,11 @@ def make_env(root: Path, **fill_args: Any) -> Env:
 
 def make_app(env: Env, **kw: Any) -> FastAPI:
     return create_app(
-        settings(**kw), logbook_path=env.logbook_path, data_dir=env.data_dir, control_socket=env.socket
+        settings(**kw),
+        logbook_path=env.logbook_path,
+        data_dir=env.data_dir,
+        control_socket=env.socket,
+        work_dir=env.root / "work",
     )
 
 

@@ -13,6 +13,8 @@ const BlockMap = (() => {
     return node;
   }
 
+  function status(f) { return f.properties.observation_status || f.properties.status || ""; }
+
   // A row's stocks in order along it: along the row's longer extent (east or north).
   function alongRow(stocks) {
     const xs = stocks.map((f) => f.properties.x), ys = stocks.map((f) => f.properties.y);
@@ -59,11 +61,13 @@ const BlockMap = (() => {
       const points = ordered.map((f) => X(f.properties.x) + "," + Y(f.properties.y)).join(" ");
       rowLayer.append(svgEl("polyline", { points, class: "row-line", "data-row": name }));
       const first = ordered[0].properties;
-      rowLayer.append(svgEl("text", { x: X(first.x) - px(8), y: Y(first.y) + px(4), "font-size": px(12),
+      rowLayer.append(svgEl("text", { x: X(first.x) - px(12), y: Y(first.y) + px(4), "font-size": px(12),
         "text-anchor": "end", class: "row-label" }, "Row " + name));
     }
     const r = Math.max(0.12, px(6));
-    for (const f of placed) {
+    // missing stocks underneath: a new stock found where one went missing stays visible on top
+    const missingFirst = placed.slice().sort((a, b) => (status(b) === "missing") - (status(a) === "missing"));
+    for (const f of missingFirst) {
       const p = f.properties;
       const dot = svgEl("circle", { cx: X(p.x), cy: Y(p.y), r, fill: options.colourOf(f), class: "stock",
         "data-stock-id": f.id ?? "", "data-row": p.row ?? "", "stroke-width": px(1.5) });
@@ -72,7 +76,7 @@ const BlockMap = (() => {
         dot.setAttribute("stroke-width", px(3));
       }
       dot.append(svgEl("title", {}, (f.id !== null ? "Stock " + f.id : "Unmatched stock") + " · row " + p.row
-        + " · " + (p.observation_status || p.status || "")));
+        + " · " + status(f)));
       dot.addEventListener("click", () => options.onPick(f));
       stockLayer.append(dot);
     }

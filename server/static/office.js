@@ -5,7 +5,7 @@
 (() => {
   const $ = (id) => document.getElementById(id);
   const STATUS_COLOURS = {
-    matched: "#2e7d32", active: "#2e7d32", new: "#1565c0", unmatched: "#1565c0", missing: "#c62828",
+    matched: "#2e7d32", reference: "#2e7d32", active: "#2e7d32", new: "#1565c0", unmatched: "#1565c0", missing: "#c62828",
     dead: "#1d1d1b", merged: "#ef6c00", fragment: "#9e9e9e",
   };
   const view = { row: null, acquisition: null, block: [], blockKey: "", rows: [], selected: null, urls: [] };
@@ -166,7 +166,7 @@
       items = [["diameter " + fmt(lo * 100, 1) + " cm", rampColour(0)], [fmt(hi * 100, 1) + " cm", rampColour(1)],
         ["none", rampColour(null)]];
     } else {
-      items = [["matched", STATUS_COLOURS.matched], ["new", STATUS_COLOURS.new], ["missing", STATUS_COLOURS.missing],
+      items = [["reference, matched", STATUS_COLOURS.matched], ["new", STATUS_COLOURS.new], ["missing", STATUS_COLOURS.missing],
         ["merged", STATUS_COLOURS.merged], ["fragment", STATUS_COLOURS.fragment]];
     }
     for (const [label, colour] of items) {
