@@ -38,24 +38,10 @@ def run(ctx: StageContext) -> Path:
     out = ctx.stage_dir("reflectance") / "stocks.json"
     if out.is_file():
         return out
-    rec, cams = read_georef(ctx)
-    if not cams.get("origin"):
-        raise MissingInput("reflectance needs a georeferenced model")
-    frame = LocalFrame.from_json({"crs": cams["crs"], "origin": cams["origin"]})
-    cloud = read_ply(ctx.stage_dir("stocks") / "stocks.ply")
-    if cloud.stock_id is None:
-        raise MissingInput("stocks.ply has no stock_id property")
-    local = frame.to_local(cloud.points)
-    if (warp := warp_of(cams)) is not None:  # the points were moved along the row; the model's poses were not
-        local = warp.undo(local)
-    stocks = _sampled_stocks(local, cloud.stock_id)
-    captures = {c["rgb"]: c for c in json.loads((ctx.acq_dir / "captures.json").read_text())}
+    stocks, views, captures = posed_stocks(ctx, "reflectance")
     homographies = _calibrated_homographies(ctx)
     masks = resolve_masks(ctx)
     images = ctx.images()
-    names = [n for n in sorted(captures) if (images / n).is_file()]
-    full = image_size(images / names[0]) if names else (0, 0)
-    views = [_at_size(v, full) for v in make_views(rec, names, max(full))]
     samples: dict[int, dict[str, list[np.ndarray]]] = {sid: {b: [] for b in BANDS} for sid in stocks}
     seen: dict[int, int] = dict.fromkeys(stocks, 0)
     skipped = 0
@@ -93,6 +79,27 @@ def run(ctx: StageContext) -> Path:
     out.with_suffix(".part").replace(out)
     ctx.report(1.0, f"{sum(1 for v in result.values() if v['ndvi'] is not None)} stocks with NDVI")
     return out
+
+
+def posed_stocks(ctx: StageContext, who: str) -> tuple[dict[int, np.ndarray], list[Any], dict[str, dict]]:
+    """(stock id -> its sampled points in the model's frame, the registered RGB views with intrinsics at the
+    full RGB size, RGB name -> capture record); ``who`` names the caller in the errors."""
+    rec, cams = read_georef(ctx)
+    if not cams.get("origin"):
+        raise MissingInput(f"{who} needs a georeferenced model")
+    frame = LocalFrame.from_json({"crs": cams["crs"], "origin": cams["origin"]})
+    cloud = read_ply(ctx.stage_dir("stocks") / "stocks.ply")
+    if cloud.stock_id is None:
+        raise MissingInput("stocks.ply has no stock_id property")
+    local = frame.to_local(cloud.points)
+    if (warp := warp_of(cams)) is not None:  # the points were moved along the row; the model's poses were not
+        local = warp.undo(local)
+    captures = {c["rgb"]: c for c in json.loads((ctx.acq_dir / "captures.json").read_text())}
+    images = ctx.images()
+    names = [n for n in sorted(captures) if (images / n).is_file()]
+    full = image_size(images / names[0]) if names else (0, 0)
+    views = [_at_size(v, full) for v in make_views(rec, names, max(full))]
+    return _sampled_stocks(local, cloud.stock_id), views, captures
 
 
 def _sampled_stocks(local: np.ndarray, ids: np.ndarray) -> dict[int, np.ndarray]:

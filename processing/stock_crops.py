@@ -23,14 +23,10 @@ from typing import Any
 
 import numpy as np
 
-from processing.context import MissingInput, StageContext
-from processing.dense import make_views, mask_path, resolve_masks
-from processing.detect import image_size, read_mask
-from processing.geo import LocalFrame
-from processing.georef import read_georef
-from processing.odometry import warp_of
-from processing.plyio import read_ply
-from processing.reflectance import _at_size, _calibrated_homographies, _sampled_stocks, _scaling
+from processing.context import StageContext
+from processing.dense import mask_path, resolve_masks
+from processing.detect import read_mask
+from processing.reflectance import _calibrated_homographies, _scaling, posed_stocks
 from processing.sequoia_meta import MetadataError, irradiance, radiance, read_band
 
 logger = logging.getLogger(__name__)
@@ -61,7 +57,7 @@ def write(ctx: StageContext, out: Path) -> list[dict[str, Any]]:
     index = out / CROPS / "views.json"
     if index.is_file():
         return list(json.loads(index.read_text()))
-    stocks, views, captures = _posed(ctx)
+    stocks, views, captures = posed_stocks(ctx, "stock crops")
     masks = resolve_masks(ctx)
     chosen = best_views(stocks, views, masks, ctx)
     (out / CROPS).mkdir(parents=True, exist_ok=True)
@@ -70,26 +66,6 @@ def write(ctx: StageContext, out: Path) -> list[dict[str, Any]]:
     index.with_suffix(".part").replace(index)
     ctx.report(1.0, f"{len(records)} crops of {len({r['target_index'] for r in records})} stocks")
     return records
-
-
-def _posed(ctx: StageContext) -> tuple[dict[int, np.ndarray], list[Any], dict[str, dict]]:
-    """(stock index -> sampled points in the model's frame, the registered views at full RGB size,
-    RGB name -> capture record)."""
-    rec, cams = read_georef(ctx)
-    if not cams.get("origin"):
-        raise MissingInput("stock crops need a georeferenced model")
-    frame = LocalFrame.from_json({"crs": cams["crs"], "origin": cams["origin"]})
-    cloud = read_ply(ctx.stage_dir("stocks") / "stocks.ply")
-    if cloud.stock_id is None:
-        raise MissingInput("stocks.ply has no stock_id property")
-    local = frame.to_local(cloud.points)
-    if (warp := warp_of(cams)) is not None:  # the points were moved along the row; the poses were not
-        local = warp.undo(local)
-    captures = {c["rgb"]: c for c in json.loads((ctx.acq_dir / "captures.json").read_text())}
-    names = [n for n in sorted(captures) if (ctx.images() / n).is_file()]
-    full = image_size(ctx.images() / names[0]) if names else (0, 0)
-    views = [_at_size(v, full) for v in make_views(rec, names, max(full))]
-    return _sampled_stocks(local, cloud.stock_id), views, captures
 
 
 def best_views(stocks: dict[int, np.ndarray], views: list[Any], masks: Path | None,

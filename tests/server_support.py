@@ -57,6 +57,43 @@ def make_app(env: Env, **kw: Any) -> FastAPI:
     )
 
 
+def add_crop_and_report(env: Env, stock_id: int, rgb_path: str | None = None) -> int:
+    """A crop of ``stock_id`` (its file at ``rgb_path`` under the work directory, default where publish
+    writes it) and every acquisition's report, as the worker's publish step leaves them; returns the view id."""
+    import json
+    import sqlite3
+
+    import cv2
+    import numpy as np
+
+    from logbook import stock_views
+
+    conn = sqlite3.connect(env.logbook_path)
+    try:
+        acq, index = conn.execute(
+            "SELECT acquisition_id, target_index FROM stock_observations WHERE stock_id=? AND target_index IS NOT NULL "
+            "ORDER BY acquisition_id LIMIT 1", (stock_id,)).fetchone()  # fmt: skip
+        uuid = conn.execute("SELECT uuid FROM acquisitions WHERE id=?", (acq,)).fetchone()[0]
+        uuids = [r[0] for r in conn.execute("SELECT uuid FROM acquisitions")]
+    finally:
+        conn.close()
+    ok, png = cv2.imencode(".png", np.zeros((4, 4), np.uint8))
+    for u in uuids:
+        folder = env.root / "work" / u / "publish"
+        (folder / "crops").mkdir(parents=True, exist_ok=True)
+        (folder / "track.png").write_bytes(png.tobytes())
+        (folder / "report.html").write_text('<h1>Acquisition</h1><img src="track.png"><img src="../../x.png">')
+    ok, jpg = cv2.imencode(".jpg", np.full((128, 64, 3), 90, np.uint8))
+    (env.root / "work" / uuid / "publish" / "crops" / f"t{index}_r1.jpg").write_bytes(jpg.tobytes())
+    view = {"target_index": index, "rank": 1, "image_name": "IMG_0001_RGB.JPG", "score": 0.9, "points": 120,
+            "box": json.dumps([10, 20, 74, 148]), "width": 64, "height": 128,
+            "outline": json.dumps([[5, 5], [60, 8], [40, 120]]), "rgb_path": rgb_path or f"{uuid}/publish/crops/t{index}_r1.jpg",
+            "ndvi_path": None}  # fmt: skip
+    with Logbook(env.logbook_path) as book:
+        book.submit(lambda c: stock_views.replace(c, acq, [view])).result()
+        return int(book.submit(lambda c: c.execute("SELECT max(id) FROM stock_views").fetchone()[0]).result())
+
+
 class LiveServer:
     """The app under a real uvicorn on 127.0.0.1 (a free port), in a thread; a context manager."""
 

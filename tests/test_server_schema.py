@@ -19,7 +19,7 @@ from schemathesis.specs.openapi.checks import (
 )
 
 from tests.hil_mocks.logbook_fill import RecordingDaemon
-from tests.server_support import Env, auth, make_app
+from tests.server_support import Env, add_crop_and_report, auth, make_app
 
 pytest_plugins = ("tests.server_fixtures",)
 
@@ -76,6 +76,7 @@ def test_api_conforms_to_its_schema(env: Env, daemon: RecordingDaemon) -> None:
     schemathesis's pytest plugin does not run under this pytest, so each operation's strategy drives a
     Hypothesis test here; its lifespan (the app's logbook) stays up for the run and is shut at the end.
     """
+    view_id = add_crop_and_report(env, env.filled.stock_ids[0])
     app = make_app(env)
     api = schemathesis.openapi.from_asgi("/openapi.json", app, headers=auth("admin"))
     operations = [result.ok() for result in api.get_all_operations()]  # type: ignore[union-attr]
@@ -88,6 +89,8 @@ def test_api_conforms_to_its_schema(env: Env, daemon: RecordingDaemon) -> None:
         "stock_id": f.stock_ids[0],
         "job_id": f.job_ids[-1],
         "row": f.row,
+        "view_id": view_id,
+        "kind": "rgb",
     }
     try:
         for operation in operations:

@@ -42,6 +42,7 @@ EXPECTED: dict[tuple[str, str], set[str]] = {
         for p in (
             "/api/v1/acquisitions",
             "/api/v1/acquisitions/{acquisition_id}",
+            "/api/v1/acquisitions/{acquisition_id}/report",
             "/api/v1/captures",
             "/api/v1/captures/{capture_id}",
             "/api/v1/images",
@@ -55,6 +56,8 @@ EXPECTED: dict[tuple[str, str], set[str]] = {
             "/api/v1/stocks",
             "/api/v1/stocks/{stock_id}",
             "/api/v1/stocks/{stock_id}/history",
+            "/api/v1/stocks/{stock_id}/images",
+            "/api/v1/stocks/{stock_id}/images/{view_id}/{kind}",
             "/api/v1/jobs",
             "/api/v1/jobs/{job_id}",
             "/api/v1/exports/stocks.geojson",
@@ -81,6 +84,8 @@ def concrete(env: Env, path: str) -> str:
         "stock_id": f.stock_ids[0],
         "job_id": f.job_ids[0],
         "row": f.row,
+        "view_id": 1,
+        "kind": "rgb",
     }
     url = re.sub(r"\{(\w+)\}", lambda m: str(values[m.group(1)]), path)
     return url + (f"?acquisition_id={f.reference_id}" if path.endswith("captures.csv") else "")

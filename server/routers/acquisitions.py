@@ -64,7 +64,7 @@ _REPORT_CSP = "default-src 'none'; img-src data:; style-src 'unsafe-inline'; fra
 @router.get(
     "/{acquisition_id}/report",
     response_class=HTMLResponse,
-    responses={200: {"description": "The report, its plots inlined.", "content": {"text/html": {}}}},
+    responses={200: {"description": "The report, its plots inlined.", "content": {"text/html": {"schema": {"type": "string"}}}}},
     summary="The processing report of an acquisition (HTML, one self-contained page)",
 )
 def get_report(

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Annotated, Any, Literal
 
-from fastapi import APIRouter, Query
+from fastapi import APIRouter, Path, Query
 from fastapi.responses import FileResponse, Response
 
 from logbook import api_queries as q
@@ -91,7 +91,7 @@ def stock_image_file(
     conn: Reader,
     stock_id: Annotated[int, id_path("Stock")],
     view_id: Annotated[int, id_path("View")],
-    kind: Literal["rgb", "ndvi"],
+    kind: Annotated[Literal["rgb", "ndvi"], Path(description="rgb: the RGB crop; ndvi: the NDVI crop.")],
 ) -> Response:
     rec = stock_views.one(conn, stock_id, view_id)
     if rec is None:

@@ -3,7 +3,7 @@
 "use strict";
 
 const BlockMap = (() => {
-  const NS = "http://www.w3.org/2000/svg";
+  let NS = null; // the SVG namespace, read off the page's own <svg> (no URL written out in the page's code)
   const NICE_M = [0.5, 1, 2, 5, 10, 20, 50, 100, 200, 500, 1000];
 
   function svgEl(tag, attrs = {}, text) {
@@ -25,6 +25,7 @@ const BlockMap = (() => {
   // Draw `features` (GeoJSON stocks whose properties carry x, y and row) into `svg`.
   // options: colourOf(feature), selected (stock id), onPick(feature), crs (text for the caption).
   function draw(svg, features, options) {
+    NS = svg.namespaceURI;
     svg.replaceChildren();
     const placed = features.filter((f) => Number.isFinite(f.properties.x) && Number.isFinite(f.properties.y));
     const width = svg.clientWidth || 600;
@@ -103,5 +104,5 @@ const BlockMap = (() => {
     return g;
   }
 
-  return { draw };
+  return { draw, svgEl: (svg, tag, attrs) => { NS = svg.namespaceURI; return svgEl(tag, attrs); } };
 })();

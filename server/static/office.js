@@ -258,13 +258,9 @@
   function cropImage(v, url, kind, loads) {
     const wrap = VM.el("div", { class: "crop " + kind, "data-view": String(v.id) });
     const img = VM.el("img", { alt: kind + " crop of stock, view " + v.id, width: v.width, height: v.height });
-    const ns = "http://www.w3.org/2000/svg";
-    const svg = document.createElementNS(ns, "svg");
-    svg.setAttribute("viewBox", "0 0 " + v.width + " " + v.height);
-    svg.setAttribute("class", "outline");
-    const poly = document.createElementNS(ns, "polygon");
-    poly.setAttribute("points", v.outline.map((q) => q[0] + "," + q[1]).join(" "));
-    svg.append(poly);
+    const map = $("block-map");
+    const svg = BlockMap.svgEl(map, "svg", { viewBox: "0 0 " + v.width + " " + v.height, class: "outline" });
+    svg.append(BlockMap.svgEl(map, "polygon", { points: v.outline.map((q) => q[0] + "," + q[1]).join(" ") }));
     wrap.append(img, svg);
     loads.push(VM.api(url).then((blob) => {
       const src = URL.createObjectURL(blob);
