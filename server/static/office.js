@@ -144,7 +144,7 @@
   function drawBlock() {
     const drawn = BlockMap.draw($("block-map"), view.block, {
       colourOf, selected: view.selected,
-      onPick: (f) => (f.id === null ? showUnmatched(f) : showStock(f.id)),
+      onPick: (f) => (f.id === null ? showUnmatched(f) : showStock(f.id).catch((err) => message(err.message))),
     });
     const rows = new Set(view.block.map((f) => f.properties.row)).size;
     const crs = (view.rows.find((r) => r.properties.crs) || { properties: {} }).properties.crs;
