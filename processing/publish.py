@@ -14,7 +14,6 @@ each stock's best views as crops (``processing.stock_crops``, cut once), recorde
 from __future__ import annotations
 
 import csv
-import datetime as dt
 import json
 import logging
 import sqlite3
@@ -24,6 +23,7 @@ from typing import Any
 import numpy as np
 
 from logbook import Logbook, stock_views
+from logbook.times import utc_iso
 from processing.context import MissingInput, StageContext
 from processing.geo import WGS84, read_geo, transform
 from processing.ingest import Plan
@@ -52,7 +52,7 @@ def write_rows(book: Logbook, plan: Plan, ctx: StageContext) -> Path:
 
 def _record_views(conn: sqlite3.Connection, plan: Plan, views: list[dict[str, Any]], out: Path) -> None:
     """The crops' rows, their files named relative to the work directory (the server's root for them)."""
-    now = dt.datetime.now(dt.UTC).isoformat(timespec="seconds")
+    now = utc_iso()
     images = stock_views.rgb_images(conn, plan.acquisition_id)
     rel = out.relative_to(plan.work_dir.parent).as_posix()
     rows = []
@@ -71,7 +71,7 @@ def _load(path: Path) -> Any:
 
 
 def _write(conn: sqlite3.Connection, plan: Plan, result: dict, reflectance: dict, crs: Any) -> None:
-    now = dt.datetime.now(dt.UTC).isoformat(timespec="seconds")
+    now = utc_iso()
     acq = plan.acquisition_id
     had = map_ids(conn, acq)  # before its observations are replaced
     conn.execute("DELETE FROM stock_observations WHERE acquisition_id=?", (acq,))

@@ -14,8 +14,8 @@ from pathlib import Path
 
 import pytest
 
+from bench.support.logbook_fill import RecordingDaemon
 from server.app import create_app
-from tests.hil_mocks.logbook_fill import RecordingDaemon
 from tests.processed_block import Block
 from tests.server_support import SECRETS, Env, LiveServer, make_app, settings
 from tests.test_stock_crops import projected, truth_stock, views_of

@@ -12,12 +12,13 @@ from fastapi.responses import HTMLResponse
 from capture.control import ControlError
 from logbook import LogbookError
 from logbook import api_queries as q
+from logbook.times import utc_iso
 from server.auth import CanControl, CanRead, IsAdmin
 from server.context import Ctx, Reader, control_error
 from server.errors import ERROR_RESPONSES, ApiError, ErrorResponse
 from server.files import inline_images
 from server.models import Acquisition, AcquisitionPage, ControlReply, PromoteResult, StartRequest
-from server.routers.common import Limit, Offset, Since, Until, id_path, not_found, now_text, utc_text
+from server.routers.common import Limit, Offset, Since, Until, id_path, not_found, utc_text
 
 logger = logging.getLogger(__name__)
 router = APIRouter(prefix="/acquisitions", tags=["acquisitions"], responses=ERROR_RESPONSES)
@@ -64,7 +65,12 @@ _REPORT_CSP = "default-src 'none'; img-src data:; style-src 'unsafe-inline'; fra
 @router.get(
     "/{acquisition_id}/report",
     response_class=HTMLResponse,
-    responses={200: {"description": "The report, its plots inlined.", "content": {"text/html": {"schema": {"type": "string"}}}}},
+    responses={
+        200: {
+            "description": "The report, its plots inlined.",
+            "content": {"text/html": {"schema": {"type": "string"}}},
+        }
+    },
     summary="The processing report of an acquisition (HTML, one self-contained page)",
 )
 def get_report(
@@ -120,9 +126,7 @@ def promote(
 ) -> PromoteResult:
     try:
         previous = (
-            ctx.write()
-            .submit(lambda c: q.promote_reference(c, acquisition_id, now_text()))
-            .result(timeout=30)
+            ctx.write().submit(lambda c: q.promote_reference(c, acquisition_id, utc_iso())).result(timeout=30)
         )
     except q.PromoteError as err:
         raise ApiError(404 if err.reason == "not_found" else 409, str(err)) from err
