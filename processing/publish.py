@@ -17,6 +17,7 @@ import csv
 import json
 import logging
 import sqlite3
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -27,6 +28,7 @@ from logbook.times import utc_iso
 from processing.context import MissingInput, StageContext
 from processing.geo import WGS84, read_geo, transform
 from processing.ingest import Plan
+from processing.registration.result import RegistrationResult
 from processing.stock_crops import write as write_crops
 
 logger = logging.getLogger(__name__)
@@ -35,7 +37,7 @@ NEW_STOCK_RADIUS_M = 0.30
 
 def write_rows(book: Logbook, plan: Plan, ctx: StageContext) -> Path:
     """Write the acquisition's stocks and observations to the logbook, then the files; return publish/."""
-    result = _load(ctx.stage_dir("register") / "result.json")
+    result = RegistrationResult.load(ctx.stage_dir("register") / "result.json")
     reflect_path = ctx.stage_dir("reflectance") / "stocks.json"
     reflectance = _load(reflect_path) if reflect_path.is_file() else {}
     crs = read_geo(ctx.acq_dir / "geo.txt").crs
@@ -70,7 +72,7 @@ def _load(path: Path) -> Any:
     return json.loads(path.read_text())
 
 
-def _write(conn: sqlite3.Connection, plan: Plan, result: dict, reflectance: dict, crs: Any) -> None:
+def _write(conn: sqlite3.Connection, plan: Plan, result: Mapping[str, Any], reflectance: dict, crs: Any) -> None:
     now = utc_iso()
     acq = plan.acquisition_id
     had = map_ids(conn, acq)  # before its observations are replaced
