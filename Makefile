@@ -4,7 +4,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-$(shell cksum pyproject.toml | cut -d' ' -f1)
 
-.PHONY: demo test check bench sysdeps clean install uninstall
+.PHONY: demo test check lint bench sysdeps clean install uninstall
 
 demo: $(STAMP)
 	$(BIN)/vinemap demo
@@ -12,10 +12,12 @@ demo: $(STAMP)
 test: $(STAMP)
 	$(BIN)/pytest -q
 
-check: $(STAMP)
+# lint first (seconds), then the README's test command
+check: lint test
+
+lint: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/mypy
-	$(BIN)/pytest -q
 
 bench: $(STAMP)
 	@for f in bench/*.py; do echo "# $$f" >&2; $(BIN)/python $$f || exit 1; done
