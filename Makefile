@@ -4,7 +4,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-$(shell cksum pyproject.toml | cut -d' ' -f1)
 
-.PHONY: demo test check bench sysdeps clean
+.PHONY: demo test check lint bench sysdeps clean install uninstall
 
 demo: $(STAMP)
 	$(BIN)/vinemap demo
@@ -12,10 +12,12 @@ demo: $(STAMP)
 test: $(STAMP)
 	$(BIN)/pytest -q
 
-check: $(STAMP)
+# lint first (seconds), then the README's test command
+check: lint test
+
+lint: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/mypy
-	$(BIN)/pytest -q
 
 bench: $(STAMP)
 	@for f in bench/*.py; do echo "# $$f" >&2; $(BIN)/python $$f || exit 1; done
@@ -38,6 +40,16 @@ $(STAMP): pyproject.toml | sysdeps
 	$(BIN)/pip install -q -e '.[dev]'
 	rm -f $(VENV)/.installed-*
 	touch $@
+
+# the appliance on this machine (sudo), or staged into DESTDIR without root; logic in systemd/install.sh
+PREFIX ?= /opt/vinemap
+INSTALL_ENV = DESTDIR="$(DESTDIR)" PREFIX="$(PREFIX)" PYTHON="$(PYTHON)"
+
+install: $(if $(DESTDIR),,sysdeps)
+	$(INSTALL_ENV) systemd/install.sh install
+
+uninstall:
+	$(INSTALL_ENV) systemd/install.sh uninstall
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache .mypy_cache .ruff_cache

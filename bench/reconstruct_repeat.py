@@ -33,10 +33,11 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from processing import geo, georef, sfm  # noqa: E402
+from processing import geo  # noqa: E402
 from processing.calibration import Calibration, write_calibration  # noqa: E402
 from processing.context import StageContext  # noqa: E402
 from processing.settings import ProcessingSettings  # noqa: E402
+from processing.stages import georef, sfm  # noqa: E402
 
 CASTLE = ROOT.parent / "shared" / "fixtures" / "sceaux_castle" / "images"
 ORIGIN = np.array([449_880.0, 5_402_120.0, 60.0])  # UTM 31N, about the castle's park

@@ -1,6 +1,6 @@
 """The stock-segmentation model contract, read from an ONNX file's ``metadata_props``.
 
-Any ONNX model that declares these keys plugs into ``processing.detect`` without code changes; a model
+Any ONNX model that declares these keys plugs into ``processing.stages.detect`` without code changes; a model
 that declares none (or only some) is refused with an error naming the missing keys, and a model whose
 graph shapes disagree with what it declares is refused too.
 
@@ -57,6 +57,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
+from processing.errors import DetectError
+
 logger = logging.getLogger(__name__)
 
 PREFIX = "vinemap."
@@ -66,10 +68,6 @@ KIND_KEYS = {"probability": ("threshold",), "instances": ("score_threshold",)}
 
 Dim = int | str | None  # a fixed size, a symbolic name, or unknown
 Shape = Sequence[Dim]
-
-
-class DetectError(Exception):
-    """Base of the detection stage's errors."""
 
 
 class ModelContractError(DetectError):

@@ -7,25 +7,29 @@ Rows are written in one transaction (all or nothing, and again from scratch when
 - a target's matched stocks take the id of their reference stock; an unmatched one takes the id of a stock
   first seen by an earlier target within ``NEW_STOCK_RADIUS_M`` of it, else a new id; reference stocks it
   did not see are recorded as missing for that date.
-Files (``publish/``): ``stocks.geojson`` (WGS84), ``stocks.csv`` and the report (``processing.report``).
+Files (``publish/``): ``stocks.geojson`` (WGS84), ``stocks.csv``, the report (``processing.report``) and
+each stock's best views as crops (``processing.stock_crops``, cut once), recorded in ``stock_views``.
 """
 
 from __future__ import annotations
 
 import csv
-import datetime as dt
 import json
 import logging
 import sqlite3
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from logbook import Logbook
+from logbook import Logbook, stock_views
+from logbook.times import utc_iso
 from processing.context import MissingInput, StageContext
 from processing.geo import WGS84, read_geo, transform
 from processing.ingest import Plan
+from processing.registration.result import RegistrationResult
+from processing.stock_crops import write as write_crops
 
 logger = logging.getLogger(__name__)
 NEW_STOCK_RADIUS_M = 0.30
@@ -33,16 +37,33 @@ NEW_STOCK_RADIUS_M = 0.30
 
 def write_rows(book: Logbook, plan: Plan, ctx: StageContext) -> Path:
     """Write the acquisition's stocks and observations to the logbook, then the files; return publish/."""
-    result = _load(ctx.stage_dir("register") / "result.json")
+    result = RegistrationResult.load(ctx.stage_dir("register") / "result.json")
     reflect_path = ctx.stage_dir("reflectance") / "stocks.json"
     reflectance = _load(reflect_path) if reflect_path.is_file() else {}
     crs = read_geo(ctx.acq_dir / "geo.txt").crs
     book.submit(lambda conn: _write(conn, plan, result, reflectance, crs)).result()
     reader = book.reader()
     try:
-        return write_files(reader.conn, plan, ctx)
+        out = write_files(reader.conn, plan, ctx)
     finally:
         reader.conn.close()
+    views = write_crops(ctx, out)
+    book.submit(lambda conn: _record_views(conn, plan, views, out)).result()
+    return out
+
+
+def _record_views(conn: sqlite3.Connection, plan: Plan, views: list[dict[str, Any]], out: Path) -> None:
+    """The crops' rows, their files named relative to the work directory (the server's root for them)."""
+    now = utc_iso()
+    images = stock_views.rgb_images(conn, plan.acquisition_id)
+    rel = out.relative_to(plan.work_dir.parent).as_posix()
+    rows = []
+    for v in views:
+        image_id, capture_id = images.get(v["image"], (None, None))
+        rows.append({**v, "image_name": v["image"], "image_id": image_id, "capture_id": capture_id,
+                     "box": json.dumps(v["box"]), "outline": json.dumps(v["outline"]), "created_at": now,
+                     "rgb_path": f"{rel}/{v['rgb']}", "ndvi_path": f"{rel}/{v['ndvi']}" if v["ndvi"] else None})
+    stock_views.replace(conn, plan.acquisition_id, rows)
 
 
 def _load(path: Path) -> Any:
@@ -51,8 +72,8 @@ def _load(path: Path) -> Any:
     return json.loads(path.read_text())
 
 
-def _write(conn: sqlite3.Connection, plan: Plan, result: dict, reflectance: dict, crs: Any) -> None:
-    now = dt.datetime.now(dt.UTC).isoformat(timespec="seconds")
+def _write(conn: sqlite3.Connection, plan: Plan, result: Mapping[str, Any], reflectance: dict, crs: Any) -> None:
+    now = utc_iso()
     acq = plan.acquisition_id
     had = map_ids(conn, acq)  # before its observations are replaced
     conn.execute("DELETE FROM stock_observations WHERE acquisition_id=?", (acq,))

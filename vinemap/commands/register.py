@@ -4,9 +4,12 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Any, cast
+from typing import TYPE_CHECKING, Any, cast
 
 import click
+
+if TYPE_CHECKING:
+    from processing.registration import RegistrationResult
 
 
 @click.command("register")
@@ -56,9 +59,9 @@ import click
 def register(reference: Path, target: Path, out: Path, method: str, plot: Path | None, eps_m: float) -> None:  # fmt: skip
     """Register the stocks of TARGET onto those of REFERENCE; write result.json (and a plot)."""
     from processing.plyio import PlyError, read_ply
-    from processing.register import Method, RegistrationError
-    from processing.register import register as run_registration
-    from processing.register_stocks import cluster_stocks
+    from processing.registration import Method, RegistrationError
+    from processing.registration import register as run_registration
+    from processing.registration.sides import cluster_stocks
 
     try:
         ref, tgt = read_ply(reference), read_ply(target)
@@ -72,19 +75,18 @@ def register(reference: Path, target: Path, out: Path, method: str, plot: Path |
         raise click.ClickException(str(err)) from err
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(out.name + ".part")
-    tmp.write_text(json.dumps(result, indent=1))
+    tmp.write_text(json.dumps(result.to_json(), indent=1))
     tmp.replace(out)
     if plot is not None:
         plot_result(result, ref.points, ref.stock_id, tgt.points, tgt.stock_id, plot)
-    matched = sum(t["match"] is not None for t in result["target"])
     click.echo(
-        f"{matched}/{len(result['target'])} target stocks matched onto {len(result['reference'])} reference stocks, "
-        f"{len(result['unmatched_reference'])} reference stocks unmatched, {result['seconds']:.2f} s -> {out}"
+        f"{result.matched()}/{len(result.target)} target stocks matched onto {len(result.reference)} reference "
+        f"stocks, {len(result.unmatched_reference)} reference stocks unmatched, {result.seconds:.2f} s -> {out}"
     )
 
 
 def plot_result(
-    result: dict[str, Any], ref_pts: Any, ref_ids: Any, tgt_pts: Any, tgt_ids: Any, path: Path
+    result: RegistrationResult, ref_pts: Any, ref_ids: Any, tgt_pts: Any, tgt_ids: Any, path: Path
 ) -> Path:
     """Top view in the row's frame (x along the row, y across it, stretched), before and after.
 
@@ -96,7 +98,7 @@ def plot_result(
     import matplotlib.pyplot as plt
     import numpy as np
 
-    from processing.register import DeformationField
+    from processing.registration import DeformationField
 
     step = max(1, (len(ref_pts) + len(tgt_pts)) // 60000)  # keep the PNG quick to draw
     rp, tp, tid = ref_pts[::step], tgt_pts[::step], tgt_ids[::step]
