@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -107,6 +108,8 @@ def main() -> None:
         "seconds": seconds,
         "folder": str(tmp) if args.keep else None,
     }))
+    if args.keep is None:
+        shutil.rmtree(tmp, ignore_errors=True)
 
 
 if __name__ == "__main__":
