@@ -20,6 +20,7 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
     "stop": ("capture", "stop", "Stop recording the current row."),
     "status": ("capture", "status", "Show the capture daemon's status."),
     "detect": ("detect", "detect", "Stock segmentation: run, evaluate, train."),
+    "bands": ("bands", "bands", "Sequoia bands: an aligned 4-band stack per capture."),
     "calibrate": ("reconstruct", "calibrate", "Calibrate a camera from ChArUco or chessboard images."),
     "reconstruct": ("reconstruct", "reconstruct", "3D stocks from a folder of images (SfM, dense, DBSCAN)."),
     "register": ("register", "register", "Register target stocks onto a reference row."),
