@@ -78,8 +78,11 @@ def grid_map(rgb: SensorModel, band: SensorModel, H: np.ndarray, size: tuple[int
     ``step`` > 1 computes it every ``step`` pixels and interpolates (the map is smooth)."""
     target = rgb.scaled(size)
     w, h = size
-    xs, ys = np.arange(0, w + step, step, dtype=float), np.arange(0, h + step, step, dtype=float)
-    gx, gy = np.meshgrid(np.minimum(xs, w - 1), np.minimum(ys, h - 1))
+    if step == 1:
+        xs, ys = np.arange(w, dtype=float), np.arange(h, dtype=float)
+    else:
+        xs, ys = np.arange(0, w + step, step, dtype=float), np.arange(0, h + step, step, dtype=float)
+    gx, gy = np.meshgrid(xs, ys)  # nodes may pass the last pixel: rays there are still defined
     grid = np.column_stack([gx.ravel(), gy.ravel()])
     uv = map_points(target, band, H, grid)
     if field is not None:

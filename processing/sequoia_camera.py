@@ -189,7 +189,7 @@ def read_sensor(path: Path) -> SensorModel:
     every tag that is absent."""
     tags = read_xmp_tags(path)
     exif, size = read_exif(path)
-    kind = tags.get("ModelType", "")
+    kind = tags.get("ModelType") or ("perspective" if Path(path).suffix.lower() in (".jpg", ".jpeg") else "fisheye")
     needed = PERSPECTIVE_TAGS if kind == "perspective" else FISHEYE_TAGS
     missing = [f"Camera:{t}" for t in needed if not tags.get(t)]
     missing += [f"EXIF {t}" for t in EXIF_TAGS if not exif.get(t)]
