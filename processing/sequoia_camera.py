@@ -15,6 +15,7 @@ Pixel convention: OpenCV's, the top-left pixel's centre at (0, 0). Camera frame:
 
 from __future__ import annotations
 
+import logging
 import re
 from dataclasses import dataclass, replace
 from fractions import Fraction
@@ -23,7 +24,10 @@ from typing import Any
 
 import numpy as np
 
+from processing.calibration import Calibration
 from processing.sequoia_meta import read_xmp_tags
+
+logger = logging.getLogger(__name__)
 
 PERSPECTIVE_TAGS = ("ModelType", "PerspectiveFocalLength", "PerspectiveDistortion", "PrincipalPoint")
 FISHEYE_TAGS = ("ModelType", "FisheyePolynomial", "FisheyeAffineMatrix", "PrincipalPoint")
@@ -219,6 +223,25 @@ def read_sensor(path: Path) -> SensorModel:
         rig_relatives=(rel[0], rel[1], rel[2]) if len(rel) == 3 else None,
         line_readout_s=readout[0] * 1e-6 if readout else None,
     )
+
+
+def factory_calibration(path: Path, native: tuple[int, int], *, refine: bool = False) -> Calibration | None:
+    """The RGB's factory model as a COLMAP FULL_OPENCV calibration at the images' size (COLMAP's pixel
+    convention: + 0.5), the SfM's default camera where no calibration file is given; ``meta["refine"]``
+    says whether the mapper may refine it. None, with a warning naming what is missing, for images
+    without the tags (other firmware, other cameras): the mapper then estimates the camera itself."""
+    try:
+        sensor = read_sensor(path)
+    except (CameraTagsMissing, OSError) as err:
+        logger.warning("no factory camera model in %s (%s): give a calibration file (vinemap calibrate)", Path(path).name, err)
+        return None
+    if not isinstance(sensor.lens, Perspective):
+        logger.warning("%s has a %s model, not the RGB's perspective one: no factory camera", Path(path).name, sensor.kind)
+        return None
+    lens = sensor.scaled(native).lens
+    assert isinstance(lens, Perspective)
+    params = (lens.fx, lens.fy, lens.cx + 0.5, lens.cy + 0.5, lens.k[0], lens.k[1], lens.p[0], lens.p[1], lens.k[2], 0.0, 0.0, 0.0)
+    return Calibration("FULL_OPENCV", native[0], native[1], params, {"source": f"XMP of {Path(path).name}", "refine": refine})
 
 
 def read_exif(path: Path) -> tuple[dict[str, Any], tuple[int, int]]:

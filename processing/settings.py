@@ -15,6 +15,10 @@ class ProcessingSettings(BaseModel):
     )
     dbscan_eps_m: float = Field(0.30, gt=0, description="DBSCAN radius for stock clustering (paper: 0.30 m).")
     voxel_m: float = Field(0.02, gt=0, description="Voxel size before clustering.")
+    sfm_refine_factory_camera: bool = Field(
+        False, description="Without a calibration file SfM starts from the RGB's factory model (its XMP): "
+        "false holds it fixed, true lets bundle adjustment refine it."
+    )
     sfm_image_size: int = Field(800, ge=200, description="SfM working resolution (long side, pixels) for SIFT features.")
     sfm_max_features: int = Field(4096, ge=256, description="Most SIFT features kept per image for SfM.")
     sfm_overlap: int = Field(2, ge=1, description="Each image is matched with this many next images (driving order).")

@@ -123,14 +123,18 @@ def image_size(path: Path) -> tuple[int, int]:
         raise SfmError(f"cannot read image {path}: {err}") from err
 
 
-def resolve_camera(ctx: StageContext, native: tuple[int, int]) -> Calibration | None:
-    """The calibration to hold fixed, scaled to the images' size; None when there is none."""
+def resolve_camera(ctx: StageContext, native: tuple[int, int], first: Path | None = None) -> Calibration | None:
+    """The calibration to hold fixed, scaled to the images' size; without a file, the factory model in
+    the ``first`` image's XMP (``processing.sequoia_camera``); None when there is neither."""
     given = ctx.camera_path or getattr(ctx.settings, "camera", None)
     path = Path(given) if given is not None else ctx.acq_dir / "camera.json"
     if not path.is_file():
         if given is not None:
             raise MissingInput(f"no calibration file {path}")
-        return None
+        from processing.sequoia_camera import factory_calibration
+
+        refine = bool(getattr(ctx.settings, "sfm_refine_factory_camera", False))
+        return factory_calibration(first, native, refine=refine) if first is not None else None
     cal = read_calibration(path)
     if (cal.width, cal.height) != native:
         if abs(cal.width / cal.height - native[0] / native[1]) > 0.01:
@@ -592,7 +596,8 @@ def run(ctx: StageContext) -> Path:
     if len(images) < 2:
         raise MissingInput(f"sfm needs at least 2 images, found {len(images)} in {ctx.images()}")
     native = image_size(images[0])
-    camera = resolve_camera(ctx, native)
+    camera = resolve_camera(ctx, native, images[0])
+    fixed_camera = camera is not None and not camera.meta.get("refine", False)
     geo_path = resolve_geo(ctx)
     priors: dict[str, Prior] = {}
     frame: LocalFrame | None = None
@@ -622,7 +627,7 @@ def run(ctx: StageContext) -> Path:
     t1 = time.perf_counter()
     use_priors = known >= 3
     scale = max(native) / min(options.image_size, max(native))
-    rec = map_database(out / "database.db", ctx.images(), out / "model", fixed_camera=camera is not None, use_priors=use_priors, options=options, scale=scale)
+    rec = map_database(out / "database.db", ctx.images(), out / "model", fixed_camera=fixed_camera, use_priors=use_priors, options=options, scale=scale)
     seconds["map"] = time.perf_counter() - t1
     model_tmp = out / "model.part"
     shutil.rmtree(model_tmp, ignore_errors=True)
@@ -639,7 +644,7 @@ def run(ctx: StageContext) -> Path:
         points3d=rec.num_points3D(),
         mean_reprojection_px=float(rec.compute_mean_reprojection_error()),
         priors=known,
-        fixed_camera=camera is not None,
+        fixed_camera=fixed_camera,
         seconds={**seconds, "total": time.perf_counter() - t0},
     )
     (out / "summary.json").write_text(json.dumps(asdict(summary), indent=2) + "\n")

@@ -7,8 +7,8 @@ decides where the tags go.
 
 XMP: namespace ``http://pix4d.com/camera/1.0/`` (prefix ``Camera``) with the tags the Sequoia writes:
 BandName, CentralWavelength, WavelengthFWHM (rdf:Seq), RigCameraIndex, CaptureUUID, Yaw, Pitch, Roll,
-ModelType, PrincipalPoint (mm), PerspectiveFocalLength (mm), PerspectiveDistortion (k1,k2,p1,p2 -- the
-simulated cameras are perspective, not the real band cameras' fisheye), VignettingPolynomial2DName and
+ModelType, PrincipalPoint (mm), PerspectiveFocalLength (mm), PerspectiveDistortion (k1,k2,k3,p1,p2 in the
+real camera's order, k3 = 0; the simulated cameras are perspective, not the real band cameras' fisheye), VignettingPolynomial2DName and
 VignettingPolynomial2D (none applied: the constant 1), SensorModel (A,B,C of SEQ-AN-01),
 IrradianceList (base64 of ``<QHHHHfff`` records), IrradianceCalibrationMeasurement, GPSXYAccuracy and
 GPSZAccuracy (metres, from the fix). The RGB file carries no band, rig or sensor-model tags.
@@ -116,7 +116,7 @@ def build_xmp(meta: ImageMeta) -> str:
     attrs.update({"Yaw": f"{y:.6f}", "Pitch": f"{p:.6f}", "Roll": f"{r:.6f}", "ModelType": "perspective",
                   "PrincipalPoint": f"{meta.principal_mm[0]:.6f},{meta.principal_mm[1]:.6f}",
                   "PerspectiveFocalLength": f"{meta.focal_mm:.6f}",
-                  "PerspectiveDistortion": ",".join(f"{v:.8f}" for v in meta.distortion)})
+                  "PerspectiveDistortion": ",".join(f"{v:.8f}" for v in _real_order(meta.distortion))})
     if meta.gps is not None:
         if meta.gps.xy_accuracy_m is not None:
             attrs["GPSXYAccuracy"] = f"{meta.gps.xy_accuracy_m:.4f}"
@@ -144,6 +144,12 @@ def build_xmp(meta: ImageMeta) -> str:
             f'<rdf:RDF xmlns:rdf="{RDF_NS}">'
             f'<rdf:Description rdf:about="" xmlns:Camera="{CAMERA_NS}" {a}>{s}</rdf:Description>'
             '</rdf:RDF></x:xmpmeta><?xpacket end="w"?>')
+
+
+def _real_order(dist: tuple[float, float, float, float]) -> tuple[float, ...]:
+    """OpenCV's k1 k2 p1 p2 as the Sequoia writes them: k1 k2 k3 p1 p2."""
+    k1, k2, p1, p2 = dist
+    return (k1, k2, 0.0, p1, p2)
 
 
 def pack_irradiance(rows: list[tuple[int, int, int, int, int, float, float, float]]) -> bytes:

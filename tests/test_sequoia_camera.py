@@ -142,3 +142,32 @@ def test_a_file_without_the_tags_is_refused_naming_them(fixtures: Path, tmp_path
     with pytest.raises(CameraTagsMissing) as err:
         read_sensor(edited)
     assert err.value.missing == ["Camera:FisheyePolynomial"]
+
+
+def test_sfm_default_camera_is_the_rgbs_factory_model(fixtures: Path, tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    from types import SimpleNamespace
+
+    from PIL import Image
+
+    from processing.calibration import Calibration, write_calibration
+    from processing.sequoia_camera import factory_calibration
+    from processing.sfm import resolve_camera
+
+    rgb = fixtures / f"{CAPTURE}_RGB.JPG"
+    cal = factory_calibration(rgb, (2304, 1728))
+    assert cal is not None and cal.model == "FULL_OPENCV" and (cal.width, cal.height) == (2304, 1728)
+    fx, fy, cx, cy, k1, k2, p1, p2, k3 = cal.params[:9]
+    assert fx == pytest.approx(4.829311 * 746.2686792733459 / 2) and cx == pytest.approx(3.051434 * 746.2686792733459 / 2 + 0.25)
+    assert (k1, k2, k3, p1, p2) == (0.179485362, -0.495503284, 0.424831322, -0.000949212, 0.000767722)
+    assert cal.meta["refine"] is False
+    # through the SfM stage: the factory camera without a file, a calibration file as the override
+    ctx = SimpleNamespace(camera_path=None, settings=SimpleNamespace(camera=None), acq_dir=tmp_path)
+    assert resolve_camera(ctx, (4608, 3456), rgb).model == "FULL_OPENCV"  # type: ignore[arg-type,union-attr]
+    write_calibration(tmp_path / "camera.json", Calibration("PINHOLE", 4608, 3456, (3500.0, 3500.0, 2304.0, 1728.0)))
+    assert resolve_camera(ctx, (4608, 3456), rgb).model == "PINHOLE"  # type: ignore[arg-type,union-attr]
+    # a file from another camera: no factory model, a warning naming the missing tags
+    plain = tmp_path / "other.jpg"
+    Image.new("RGB", (64, 48)).save(plain)
+    with caplog.at_level("WARNING"):
+        assert factory_calibration(plain, (64, 48)) is None
+    assert "Camera:PerspectiveFocalLength" in caplog.text and "vinemap calibrate" in caplog.text
