@@ -78,6 +78,7 @@ class ImageMeta:
     irradiance: list[tuple[int, int, int, int, int, float, float, float]] = field(default_factory=list)
     irradiance_calibration: list[tuple[int, int, int, int]] = field(default_factory=list)
     software: str = "vinemap-sim"
+    optics: dict[str, str] = field(default_factory=dict)  # lens tags replacing the perspective ones (sim.optics)
 
 
 # -- public ------------------------------------------------------------------------------------------------
@@ -117,6 +118,10 @@ def build_xmp(meta: ImageMeta) -> str:
                   "PrincipalPoint": f"{meta.principal_mm[0]:.6f},{meta.principal_mm[1]:.6f}",
                   "PerspectiveFocalLength": f"{meta.focal_mm:.6f}",
                   "PerspectiveDistortion": ",".join(f"{v:.8f}" for v in _real_order(meta.distortion))})
+    if meta.optics.get("ModelType", "perspective") != "perspective":
+        for k in ("PerspectiveFocalLength", "PerspectiveDistortion"):
+            del attrs[k]
+    attrs.update(meta.optics)
     if meta.gps is not None:
         if meta.gps.xy_accuracy_m is not None:
             attrs["GPSXYAccuracy"] = f"{meta.gps.xy_accuracy_m:.4f}"

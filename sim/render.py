@@ -31,7 +31,7 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -43,6 +43,18 @@ from sim.world import World
 logger = logging.getLogger(__name__)
 
 BANDS = ("GRE", "RED", "REG", "NIR")
+
+
+class Lens(Protocol):
+    """What the renderer needs of a camera: :class:`Intrinsics`, or a band's fisheye (``sim.optics``)."""
+
+    width: int
+    height: int
+
+    @property
+    def fx(self) -> float: ...
+
+    def ray_directions(self) -> np.ndarray: ...
 
 
 class RenderError(Exception):
@@ -260,7 +272,7 @@ class Renderer:
         logger.info("renderer: %d triangles", self.mesh.n_triangles)
 
     # -- public -------------------------------------------------------------------------------------------
-    def render(self, pose: Pose, intrinsics: Intrinsics, *, light: Light | None = None,
+    def render(self, pose: Pose, intrinsics: Lens, *, light: Light | None = None,
                row_poses: list[Pose] | None = None, exposure: float | None = None) -> dict[str, Any]:
         """Render one frame; ``row_poses`` (one per image row) gives a rolling-shutter exposure."""
         light = light or self.light
@@ -314,7 +326,7 @@ class Renderer:
 
     # -- internals ----------------------------------------------------------------------------------------
     def _hits(self, rays: np.ndarray, t: np.ndarray, tri: np.ndarray, uv: np.ndarray, face: np.ndarray,
-              intr: Intrinsics) -> _Hits:
+              intr: Lens) -> _Hits:
         d = rays[:, 3:]
         p = rays[:, :3] + t[:, None] * d
         mat = self.mesh.material[tri]
