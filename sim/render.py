@@ -48,8 +48,11 @@ BANDS = ("GRE", "RED", "REG", "NIR")
 class Lens(Protocol):
     """What the renderer needs of a camera: :class:`Intrinsics`, or a band's fisheye (``sim.optics``)."""
 
-    width: int
-    height: int
+    @property
+    def width(self) -> int: ...
+
+    @property
+    def height(self) -> int: ...
 
     @property
     def fx(self) -> float: ...
