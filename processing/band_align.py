@@ -46,6 +46,7 @@ class BandFit:
     matches: int = 0
     residuals_px: np.ndarray = field(default_factory=lambda: np.empty(0))
     refined: bool = False
+    pairs: tuple[np.ndarray, np.ndarray] | None = None  # the scored matches: RGB px (full size), band px
     field: Any = None  # smooth correction (band pixels) over full-size RGB pixels: parallax off the plane
 
     @property
@@ -186,6 +187,7 @@ def _fit_field(fit: BandFit, rgb: SensorModel, band: SensorModel, a: np.ndarray,
         resid[~train] = np.linalg.norm(rbf(pts[~train]) - d[~train], axis=1)
     fit.field = RBFInterpolator(pts, d, kernel="thin_plate_spline", smoothing=FIELD_SMOOTHING)
     fit.residuals_px, fit.matches = resid, int(len(pts))
+    fit.pairs = (pts, band_px[keep])
 
 
 def _to_full(uv: np.ndarray, size: tuple[int, int], full: tuple[int, int]) -> np.ndarray:

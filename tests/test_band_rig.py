@@ -1,0 +1,45 @@
+"""Bands in 3D: a band's rig pose fitted to 3D points and their band pixels, and projection through it."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from processing.band_rig import BandPose, estimate_pose, factory_pose, project, read_rig, write_rig
+from processing.sequoia_camera import Fisheye, SensorModel
+from sim.optics import HALF_TURN, band_lens, band_to_rgb
+
+
+def _nir() -> SensorModel:
+    lens = band_lens("NIR", 640, 480)
+    return SensorModel("NIR", (640, 480), Fisheye(lens.poly, lens.affine, lens.cx, lens.cy), 0.0075, HALF_TURN)
+
+
+def test_rig_pose_recovered_from_points_and_band_pixels(tmp_path: Path) -> None:
+    sensor = _nir()
+    truth = BandPose(*band_to_rgb("NIR"))
+    rng = np.random.default_rng(3)
+    pts = np.column_stack([rng.uniform(-0.6, 0.6, 400), rng.uniform(-0.45, 0.45, 400), rng.uniform(0.6, 1.6, 400)])
+    uv, ok = project(sensor, truth, pts)
+    assert ok.sum() > 300
+    pts, uv = pts[ok], uv[ok] + rng.normal(0, 0.3, (ok.sum(), 2))
+    uv[:20] += 40.0  # a few wrong matches
+    start = factory_pose(sensor)
+    start_err = np.median(np.linalg.norm(project(sensor, start, pts)[0] - uv, axis=1))
+    est = estimate_pose(sensor, pts, uv)
+    angle = np.degrees(np.arccos(np.clip((np.trace(est.R @ truth.R.T) - 1) / 2, -1, 1)))
+    assert start_err > 5 and est.residual_px is not None and est.residual_px < 0.5
+    assert angle < 0.05 and np.linalg.norm(est.t - truth.t) < 0.003
+    back = read_rig(write_rig(tmp_path / "bands_rig.json", {"NIR": est}))["NIR"]
+    assert np.allclose(back.R, est.R) and back.residual_px == pytest.approx(est.residual_px, abs=1e-3)
+    with pytest.raises(ValueError, match="at least 6"):
+        estimate_pose(sensor, pts[:3], uv[:3])
+
+
+def test_points_behind_or_outside_the_band_are_not_seen() -> None:
+    sensor = _nir()
+    uv, ok = project(sensor, factory_pose(sensor), np.array([[0.0, 0.0, 1.0], [0.0, 0.0, -1.0], [5.0, 0.0, 1.0]]))
+    assert ok.tolist() == [True, False, False]
+    assert uv[0] == pytest.approx([sensor.lens.cx, sensor.lens.cy])
