@@ -1,10 +1,13 @@
 """Reflectance stage: per-stock band reflectance, NDVI and NDRE for this acquisition.
 
 Each stock's 3D points are projected into every registered RGB view (georef poses); the projections that
-fall on that view's stock mask are the stock's pixels there. They are carried to each band image by the
-RGB-to-band homography (``camera.json`` ``"bands": {"NIR": {"homography": 3x3}, ...}`` from calibration,
-else the plain scaling between the image sizes, right where the bands share the RGB's view as the
-synthetic camera's do), and read as radiance (``processing.sequoia_meta``), divided by the sunshine
+fall on that view's stock mask are the stock's pixels there. Each band reads them in 3D where the
+acquisition has the band's rig pose (``bands_rig.json`` in the work or acquisition folder,
+``processing.band_rig``) and the band file its factory lens (XMP, ``processing.sequoia_camera``): the
+points are projected through that band's own lens and pose. Otherwise they are carried by the RGB-to-band
+homography (``camera.json`` ``"bands": {"NIR": {"homography": 3x3}, ...}`` from calibration), else the plain
+scaling between the image sizes (right only where the bands share the RGB's view, as the synthetic
+camera's do; on a real Sequoia ~850 px off, see ``processing/SEQUOIA_OPTICS.md``), and read as radiance (``processing.sequoia_meta``), divided by the sunshine
 irradiance of that band at that capture. A stock's value per band is the median over all its samples;
 NDVI = (NIR - RED) / (NIR + RED), NDRE = (NIR - REG) / (NIR + REG). Without a reflectance panel the values
 are proportional to reflectance per band, so the indices are comparable across dates, not absolute.
@@ -20,6 +23,7 @@ from typing import Any
 
 import numpy as np
 
+from processing.band_rig import BandPose, project, read_rig
 from processing.context import MissingInput, StageContext
 from processing.dense import make_views, mask_path, resolve_masks
 from processing.detect import image_size, read_mask
@@ -27,6 +31,7 @@ from processing.geo import LocalFrame
 from processing.georef import read_georef
 from processing.odometry import warp_of
 from processing.plyio import read_ply
+from processing.sequoia_camera import CameraTagsMissing, read_sensor
 from processing.sequoia_meta import MetadataError, irradiance, radiance, read_band
 
 logger = logging.getLogger(__name__)
@@ -51,6 +56,7 @@ def run(ctx: StageContext) -> Path:
     stocks = _sampled_stocks(local, cloud.stock_id)
     captures = {c["rgb"]: c for c in json.loads((ctx.acq_dir / "captures.json").read_text())}
     homographies = _calibrated_homographies(ctx)
+    rig = read_rig(ctx.stage_dir("bands") / "bands_rig.json") or read_rig(ctx.acq_dir / "bands_rig.json")
     masks = resolve_masks(ctx)
     images = ctx.images()
     names = [n for n in sorted(captures) if (images / n).is_file()]
@@ -77,12 +83,10 @@ def run(ctx: StageContext) -> Path:
                 skipped += 1
                 logger.debug("%s: %s", name, err)
                 continue
-            H = homographies.get(band, _scaling(view.size, values.shape[::-1]))
-            for sid, uv in hits.items():
-                q = np.column_stack([uv, np.ones(len(uv))]) @ H.T
-                q = np.rint(q[:, :2] / q[:, 2:3]).astype(int)
-                ok = (q[:, 0] >= 0) & (q[:, 1] >= 0) & (q[:, 0] < values.shape[1]) & (q[:, 1] < values.shape[0])
-                samples[sid][band].append(values[q[ok, 1], q[ok, 0]])
+            pose = rig.get(band)
+            for sid, (uv, pts) in hits.items():
+                q = _band_pixels(view, images / name, pose, uv, pts, homographies.get(band), values.shape)
+                samples[sid][band].append(values[q[:, 1], q[:, 0]])
         for sid in hits:
             seen[sid] += 1
     if skipped:
@@ -108,22 +112,58 @@ def _sampled_stocks(local: np.ndarray, ids: np.ndarray) -> dict[int, np.ndarray]
     return stocks
 
 
-def _stock_pixels(view: Any, stocks: dict[int, np.ndarray], mask: np.ndarray | None) -> dict[int, np.ndarray]:
-    """Per stock, its projected points that land inside the image on a stock pixel (RGB pixels)."""
+def _stock_pixels(view: Any, stocks: dict[int, np.ndarray], mask: np.ndarray | None) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+    """Per stock, its projected points that land inside the image on a stock pixel: (RGB pixels, points)."""
     w, h = view.size
     hits = {}
     for sid, pts in stocks.items():
         uv, z = view.project(pts)
         ok = (z > 0.05) & (uv[:, 0] >= 0) & (uv[:, 1] >= 0) & (uv[:, 0] < w - 0.5) & (uv[:, 1] < h - 0.5)
-        uv = uv[ok]
+        uv, pts = uv[ok], pts[ok]
         if mask is not None and len(uv):
             px = np.rint(uv).astype(int)
             px[:, 0] = np.clip(px[:, 0], 0, mask.shape[1] - 1)
             px[:, 1] = np.clip(px[:, 1], 0, mask.shape[0] - 1)
-            uv = uv[mask[px[:, 1], px[:, 0]]]
+            on = mask[px[:, 1], px[:, 0]]
+            uv, pts = uv[on], pts[on]
         if len(uv) >= 10:
-            hits[sid] = uv
+            hits[sid] = (uv, pts)
     return hits
+
+
+def _band_pixels(view: Any, band_file: Path, pose: BandPose | None, uv: np.ndarray, pts: np.ndarray,
+                 H: np.ndarray | None, shape: tuple[int, ...]) -> np.ndarray:
+    """Integer band pixels (inside the image) of a stock's points seen at RGB pixels ``uv``: in 3D through
+    the band's lens and rig pose where both are known, else by the homography or the plain scaling."""
+    q: np.ndarray | None = None
+    if pose is not None:
+        try:
+            sensor = _band_sensor(band_file)
+        except CameraTagsMissing as err:
+            logger.warning("reflectance: %s; the band is read by %s", err, "homography" if H is not None else "scaling")
+        else:
+            duv, ok = project(sensor, pose, pts @ view.R.T + view.t)
+            q = np.rint(duv[ok]).astype(int)
+    if q is None:
+        M = H if H is not None else _scaling(view.size, (shape[1], shape[0]))
+        p = np.column_stack([uv, np.ones(len(uv))]) @ M.T
+        q = np.rint(p[:, :2] / p[:, 2:3]).astype(int)
+    ok = (q[:, 0] >= 0) & (q[:, 1] >= 0) & (q[:, 0] < shape[1]) & (q[:, 1] < shape[0])
+    return q[ok]
+
+
+_SENSORS: dict[tuple[Path, str], Any] = {}
+
+
+def _band_sensor(path: Path) -> Any:
+    """A band file's factory lens; one camera's images of a band share it, so it is read once per folder
+    and band."""
+    key = (path.parent, path.stem.rpartition("_")[2])
+    if key not in _SENSORS:
+        if len(_SENSORS) > 64:
+            _SENSORS.clear()
+        _SENSORS[key] = read_sensor(path)
+    return _SENSORS[key]
 
 
 def _summary(per_band: dict[str, list[np.ndarray]], views: int) -> dict[str, Any]:

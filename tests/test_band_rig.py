@@ -43,3 +43,36 @@ def test_points_behind_or_outside_the_band_are_not_seen() -> None:
     uv, ok = project(sensor, factory_pose(sensor), np.array([[0.0, 0.0, 1.0], [0.0, 0.0, -1.0], [5.0, 0.0, 1.0]]))
     assert ok.tolist() == [True, False, False]
     assert uv[0] == pytest.approx([sensor.lens.cx, sensor.lens.cy])
+
+
+def test_reflectance_reads_a_band_in_3d_through_its_lens_and_pose(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    import datetime as dt
+
+    from processing.dense import View
+    from processing.reflectance import _band_pixels
+    from sim.metadata import ImageMeta, encode_tiff
+    from sim.optics import xmp_fisheye
+
+    meta = ImageMeta(time=dt.datetime(2026, 6, 1, tzinfo=dt.UTC), capture_uuid="0" * 32, band="NIR",
+                     pixel_mm=0.0075, optics=xmp_fisheye("NIR", 640, 480))
+    band_file = tmp_path / "IMG_260601_000000_0000_NIR.TIF"
+    band_file.write_bytes(encode_tiff(np.zeros((480, 640), np.uint16), meta))
+    K = np.array([[500.0, 0, 319.5], [0, 500.0, 239.5], [0, 0, 1]])
+    R = np.array([[1.0, 0, 0], [0, 0, -1], [0, 1, 0]])  # a camera looking along +y of the local frame
+    view = View("IMG_RGB.JPG", K, R, np.array([0.0, 0.0, 0.5]), (640, 480), np.zeros(4))
+    pts = np.array([[0.1, 1.0, 0.0], [-0.2, 1.5, 0.3], [0.0, 0.8, -0.1]])
+    uv, _ = view.project(pts)
+    pose = BandPose(*band_to_rgb("NIR"))
+    q = _band_pixels(view, band_file, pose, uv, pts, None, (480, 640))
+    expected, ok = project(_nir(), pose, pts @ R.T + view.t)
+    assert ok.all() and np.array_equal(q, np.rint(expected).astype(int))
+    # the scene turned half a turn: far from where plain scaling reads it
+    scaled = _band_pixels(view, band_file, None, uv, pts, None, (480, 640))
+    assert np.min(np.linalg.norm(q - scaled, axis=1)) > 50
+    # a band file without its lens tags: a warning, and the scaling
+    plain = tmp_path / "other" / "IMG_260601_000000_0000_NIR.TIF"
+    plain.parent.mkdir()
+    plain.write_bytes(encode_tiff(np.zeros((480, 640), np.uint16), ImageMeta(time=meta.time, capture_uuid="0" * 32, band="NIR", optics={"ModelType": "fisheye"})))
+    with caplog.at_level("WARNING"):
+        fallback = _band_pixels(view, plain, pose, uv, pts, None, (480, 640))
+    assert np.array_equal(fallback, scaled) and "Camera:FisheyePolynomial" in caplog.text
