@@ -48,8 +48,8 @@ def test_points_behind_or_outside_the_band_are_not_seen() -> None:
 def test_reflectance_reads_a_band_in_3d_through_its_lens_and_pose(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
     import datetime as dt
 
-    from processing.dense import View
-    from processing.reflectance import _band_pixels
+    from processing.stages.dense import View
+    from processing.stages.reflectance import _band_pixels
     from sim.metadata import ImageMeta, encode_tiff
     from sim.optics import xmp_fisheye
 

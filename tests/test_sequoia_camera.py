@@ -151,7 +151,7 @@ def test_sfm_default_camera_is_the_rgbs_factory_model(fixtures: Path, tmp_path: 
 
     from processing.calibration import Calibration, write_calibration
     from processing.sequoia_camera import factory_calibration
-    from processing.sfm import resolve_camera
+    from processing.stages.sfm import resolve_camera
 
     rgb = fixtures / f"{CAPTURE}_RGB.JPG"
     cal = factory_calibration(rgb, (2304, 1728))
