@@ -71,7 +71,7 @@ def main() -> None:
     ap.add_argument("--min-px", type=int, default=1500, help="smallest truth stock looked at, pixels")
     args = ap.parse_args()
     from processing.detect import DEFAULT_MODEL
-    from processing.detect_eval import load_samples
+    from processing.labels import load_samples
 
     models = args.model or [DEFAULT_MODEL]
     with tempfile.TemporaryDirectory(prefix="vinemap-extremities-") as tmp:

@@ -24,26 +24,16 @@ import logging
 import time
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import asdict, dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from processing.detect import DetectError, Detector, list_images, mask_name, read_rgb
+from processing.detect import DetectError, Detector, read_rgb
+from processing.labels import Sample
 
 logger = logging.getLogger(__name__)
 
 Progress = Callable[[float, str], None]
-
-
-@dataclass(frozen=True)
-class Sample:
-    """One labelled image; ``truth()`` loads (labels int32 0 = none, ignore bool | None)."""
-
-    name: str
-    image: Path
-    truth: Callable[[], tuple[np.ndarray, np.ndarray | None]]
-    row_ids: frozenset[int] | None = None  # stocks of the imaged row (a pass folder's truth.json)
 
 
 @dataclass(frozen=True)
@@ -67,91 +57,6 @@ class EvalReport:
 
     def as_dict(self) -> dict[str, Any]:
         return asdict(self)
-
-
-def _read_png(path: Path) -> np.ndarray:
-    import cv2
-
-    a = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if a is None:
-        raise DetectError(f"cannot read {path}")
-    return a[..., 0] if a.ndim == 3 else a
-
-
-def pass_samples(folder: str | Path) -> list[Sample]:
-    """The labelled images of a synthetic pass folder."""
-    folder = Path(folder)
-    images = list_images(folder / "images")
-    row_ids = None
-    if (folder / "truth.json").exists():
-        import json
-
-        try:
-            row_ids = frozenset(
-                int(i) for i in json.loads((folder / "truth.json").read_text())["stocks_in_row"]
-            )
-        except (ValueError, KeyError, TypeError) as err:
-            raise DetectError(f"{folder / 'truth.json'} has no readable stocks_in_row: {err}") from err
-    samples = []
-    for img in images:
-        mpath = folder / "masks" / mask_name(img)
-        ipath = folder / "ids" / mask_name(img)
-        if not mpath.exists():
-            raise DetectError(f"{folder} has no truth mask for {img.name} (expected {mpath})")
-
-        def truth(mpath: Path = mpath, ipath: Path = ipath) -> tuple[np.ndarray, np.ndarray | None]:
-            mask = _read_png(mpath) > 0
-            if ipath.exists():
-                ids = _read_png(ipath).astype(np.int32)
-                if ids.shape != mask.shape:
-                    raise DetectError(f"{ipath} is {ids.shape}, its mask {mask.shape}")
-                labels = np.where(mask, ids, 0)
-                # stock pixels without an id: one extra instance per connected blob is not knowable;
-                # count them as crowd (ignored) rather than invent instances
-                ignore = mask & (ids == 0)
-                return labels, ignore if ignore.any() else None
-            import cv2
-
-            _, labels = cv2.connectedComponents(mask.astype(np.uint8), connectivity=8, ltype=cv2.CV_32S)
-            return labels, None
-
-        samples.append(Sample(img.name, img, truth, row_ids))
-    if not samples:
-        raise DetectError(f"no images under {folder / 'images'}")
-    return samples
-
-
-def coco_samples(path: str | Path, image_root: str | Path | None = None,
-                 categories: Sequence[str] | None = None) -> list[Sample]:  # fmt: skip
-    from processing.coco import load_coco
-
-    out = []
-    for im in load_coco(path, image_root, categories):
-        if not im.path.exists():
-            raise DetectError(f"COCO image {im.file_name} not found at {im.path}")
-
-        def truth(im: Any = im) -> tuple[np.ndarray, np.ndarray | None]:
-            ignore = im.ignore()
-            return im.labels(), ignore if ignore.any() else None
-
-        out.append(Sample(im.file_name, im.path, truth))
-    return out
-
-
-def load_samples(data: str | Path, image_root: str | Path | None = None) -> list[Sample]:
-    """A pass folder, a folder of pass folders, or a COCO JSON."""
-    data = Path(data)
-    if data.is_file() and data.suffix.lower() == ".json":
-        return coco_samples(data, image_root)
-    if (data / "images").is_dir():
-        return pass_samples(data)
-    if data.is_dir():
-        subs = sorted(p for p in data.iterdir() if (p / "images").is_dir())
-        if subs:
-            return [s for sub in subs for s in pass_samples(sub)]
-    raise DetectError(
-        f"{data} is neither a pass folder (images/, masks/, ids/), a folder of them, nor a COCO JSON"
-    )
 
 
 @dataclass

@@ -1,9 +1,12 @@
 """Training recipe of the stock-segmentation model (the ``[train]`` extra: ``pip install torch==2.13.0``).
 
-A small U-Net learns a per-pixel stock probability at the working resolution from labelled images
-(synthetic pass folders with ``masks/``, or COCO polygon annotations), with the augmentations the real
-camera needs (light and colour jitter, gamma, motion blur along the row, defocus, sensor noise, JPEG
-artefacts, flips, zoom and shift). The learning rate follows a cosine over the time budget, so a run
+A small U-Net (``processing.detect_net``) learns a per-pixel stock probability, a centre heatmap and
+offsets at the working resolution from labelled images in any format ``processing.labels`` reads
+(synthetic pass folders, COCO, PNG semantic masks, YOLO), with the augmentations of
+``processing.detect_augment``. Images smaller than the working size are close-up crops (a trunk
+filling the picture): half of the time they are trained as a mosaic of several crops, so that the
+network also sees their trunks at the smaller scales of whole frames. Training starts from scratch, from
+an earlier run's ``.pt`` or from an exported ONNX model (the shipped one: fine-tuning). The learning rate follows a cosine over the time budget, so a run
 of N minutes ends with a converged model. The result is exported to ONNX with the vinemap contract in
 its ``metadata_props`` (``processing.model_contract``) and checked against onnxruntime before it is
 written. torch is imported only inside the functions that need it.
@@ -23,16 +26,35 @@ from typing import Any
 import numpy as np
 
 from processing.detect import DetectError, cpu_count, read_rgb
+from processing.detect_augment import augment, mosaic
+from processing.detect_net import (
+    MEAN,
+    OFFSET_SCALE,
+    STD,
+    TrainError,
+    _import_torch,
+    _loss,
+    build_net,
+    export_onnx,
+    onnx_base,
+    state_from_onnx,
+    to_input,
+    widen_state,
+)
 from processing.model_contract import ModelContract
 
 logger = logging.getLogger(__name__)
 
-MEAN = (0.5, 0.5, 0.5)
-STD = (0.25, 0.25, 0.25)
-
-
-class TrainError(DetectError):
-    """Training could not run (no torch, no data, unreadable labels)."""
+__all__ = [
+    "TrainConfig",
+    "TrainError",
+    "build_net",
+    "offset_weights",
+    "augment",
+    "train",
+    "tune",
+    "widen_state",
+]
 
 
 @dataclass
@@ -51,7 +73,9 @@ class TrainConfig:
     min_instance_px: int = 40  # at the working resolution
     sigma_px: float = 5.0  # centre heatmap Gaussian, working pixels
     val_every_s: float = 300.0
-    init: str | None = None  # a .pt state dict of an earlier run (same or narrower base) to continue from
+    init: str | None = None  # an earlier run's .pt (same or narrower base) or an exported .onnx to start from
+    steps: int | None = None  # stop after this many steps; the cosine then runs over steps, not minutes
+    mosaic: float = 0.5  # share of close-up crops (images under the working size) trained as a mosaic
     device: str = "cpu"  # torch device of the network: "cuda" trains on a GPU (augmentation stays on the CPU)
 
 
@@ -64,6 +88,7 @@ class Dataset:
     targets: np.ndarray  # float16 [N, h, w] stock share of each working pixel (soft labels)
     ids: np.ndarray  # uint16 [N, h, w] instance per working pixel (nearest), 0 none
     names: list[str]
+    crops: np.ndarray  # bool [N]: the image was smaller than the working size (a close-up crop)
 
 
 def load_dataset(data: Sequence[str | Path], size: tuple[int, int], image_root: str | Path | None = None,
@@ -71,7 +96,7 @@ def load_dataset(data: Sequence[str | Path], size: tuple[int, int], image_root: 
     """Every labelled image of ``data`` (pass folders, folders of pass folders, COCO JSON), at ``size``."""
     import cv2
 
-    from processing.detect_eval import load_samples
+    from processing.labels import load_samples
 
     samples = []
     for item in data:
@@ -85,6 +110,7 @@ def load_dataset(data: Sequence[str | Path], size: tuple[int, int], image_root: 
     images = np.empty((n, size[1], size[0], 3), np.uint8)
     targets = np.empty((n, size[1], size[0]), np.float16)
     ids = np.empty((n, size[1], size[0]), np.uint16)
+    crops = np.zeros(n, bool)
     for i, s in enumerate(samples):
         rgb, full = read_rgb(s.image, size)
         labels, ignore = s.truth()
@@ -93,10 +119,11 @@ def load_dataset(data: Sequence[str | Path], size: tuple[int, int], image_root: 
                 f"truth of {s.image} is {labels.shape[1]}x{labels.shape[0]}, the image {full[0]}x{full[1]}"
             )
         mask = (labels > 0) if ignore is None else (labels > 0) | ignore
+        crops[i] = full[0] < size[0] and full[1] < size[1]
+        # as the detector resizes (Detector._prepare): area when shrinking, bilinear when enlarging
+        interp = cv2.INTER_AREA if rgb.shape[1] > size[0] else cv2.INTER_LINEAR
         images[i] = (
-            rgb
-            if (rgb.shape[1], rgb.shape[0]) == size
-            else cv2.resize(rgb, size, interpolation=cv2.INTER_AREA)
+            rgb if (rgb.shape[1], rgb.shape[0]) == size else cv2.resize(rgb, size, interpolation=interp)
         )
         targets[i] = cv2.resize(mask.astype(np.float32), size, interpolation=cv2.INTER_AREA)
         _, dense = np.unique(labels, return_inverse=True)  # any id range -> 0..K (0 stays background)
@@ -104,7 +131,7 @@ def load_dataset(data: Sequence[str | Path], size: tuple[int, int], image_root: 
         ids[i] = cv2.resize(dense, size, interpolation=cv2.INTER_NEAREST)
         if log and (i + 1) % 200 == 0:
             log(f"loaded {i + 1}/{n} images")
-    return Dataset(images, targets, ids, [str(s.image) for s in samples])
+    return Dataset(images, targets, ids, [str(s.image) for s in samples], crops)
 
 
 def make_targets(ids: np.ndarray, sigma: float, min_px: int) -> tuple[np.ndarray, np.ndarray]:
@@ -151,190 +178,7 @@ def offset_weights(ids: np.ndarray) -> np.ndarray:
     return w.reshape(ids.shape).astype(np.float32)
 
 
-# -- augmentation (numpy / OpenCV, at the working size) -----------------------------------------------
-
-
-def augment(rng: np.random.Generator, img: Any, target: Any, ids: Any,
-            crop: tuple[int, int] | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
-    """One random variant of (image, soft mask, ids): geometry on all three (ids by nearest), then an
-    optional random crop, photometry on the image."""
-    import cv2
-
-    x: Any
-    h, w = target.shape
-    target = target.astype(np.float32)
-    if rng.random() < 0.5:
-        img, target, ids = img[:, ::-1], target[:, ::-1], ids[:, ::-1]
-    if rng.random() < 0.7:  # zoom and shift (distance to the row and camera height vary)
-        s = float(np.exp(rng.uniform(np.log(0.8), np.log(1.3))))
-        angle = float(rng.normal(0, 3))
-        m = cv2.getRotationMatrix2D((w / 2, h / 2), angle, s).astype(np.float64)
-        m[:, 2] += rng.uniform(-0.1, 0.1, 2) * np.array([w, h], np.float64)
-
-        def warp(a: Any, interp: int) -> Any:  # outside the picture is black background: a reflected
-            # border would mirror a stock beside itself under one id, with one centre between the two
-            a = np.ascontiguousarray(a)
-            return cv2.warpAffine(a, m, (w, h), flags=interp, borderMode=cv2.BORDER_CONSTANT)
-
-        img, target, ids = (
-            warp(img, cv2.INTER_LINEAR),
-            warp(target, cv2.INTER_LINEAR),
-            warp(ids, cv2.INTER_NEAREST),
-        )
-    if crop is not None and (crop[0] < w or crop[1] < h):
-        cw, ch = min(crop[0], w), min(crop[1], h)
-        x0, y0 = int(rng.integers(0, w - cw + 1)), int(rng.integers(0, h - ch + 1))
-        img, target, ids = (
-            img[y0 : y0 + ch, x0 : x0 + cw],
-            target[y0 : y0 + ch, x0 : x0 + cw],
-            ids[y0 : y0 + ch, x0 : x0 + cw],
-        )
-    x = np.ascontiguousarray(img).astype(np.float32)
-    if rng.random() < 0.8:  # colour: white balance, saturation, hue
-        x *= rng.uniform(0.85, 1.15, 3).astype(np.float32)
-        hsv = cv2.cvtColor(np.clip(x, 0, 255).astype(np.uint8), cv2.COLOR_RGB2HSV).astype(np.float32)
-        hsv[..., 0] = (hsv[..., 0] + rng.uniform(-8, 8)) % 180
-        hsv[..., 1] *= rng.uniform(0.6, 1.4)
-        x = cv2.cvtColor(np.clip(hsv, 0, [179, 255, 255]).astype(np.uint8), cv2.COLOR_HSV2RGB).astype(
-            np.float32
-        )
-    if rng.random() < 0.9:  # light: brightness, contrast, gamma
-        mean = x.mean()
-        x = (x - mean) * rng.uniform(0.7, 1.3) + mean * rng.uniform(0.55, 1.45)
-        x = 255.0 * (np.clip(x, 0, 255) / 255.0) ** rng.uniform(0.7, 1.4)
-    if rng.random() < 0.5:  # motion blur along the row (the tractor drives), a few degrees off
-        n = int(rng.integers(3, 10))
-        k: Any = np.zeros((n, n), np.float32)
-        k[n // 2, :] = 1.0
-        rot = cv2.getRotationMatrix2D(((n - 1) / 2, (n - 1) / 2), float(rng.normal(0, 8)), 1.0)
-        k = cv2.warpAffine(k, rot, (n, n))
-        x = cv2.filter2D(x, -1, k / max(k.sum(), 1e-6))
-    elif rng.random() < 0.25:  # defocus
-        x = cv2.GaussianBlur(x, (0, 0), float(rng.uniform(0.5, 1.3)))
-    if rng.random() < 0.7:  # sensor noise
-        x = x + rng.normal(0, rng.uniform(1, 9), x.shape).astype(np.float32)
-    out: Any = np.clip(x, 0, 255).astype(np.uint8)
-    if rng.random() < 0.3:  # JPEG artefacts
-        ok, buf = cv2.imencode(".jpg", out, [cv2.IMWRITE_JPEG_QUALITY, int(rng.integers(35, 95))])
-        if ok:
-            out = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED)
-    return out, np.ascontiguousarray(target), np.ascontiguousarray(ids)
-
-
-def to_input(images: np.ndarray) -> np.ndarray:
-    """uint8 [N, h, w, 3] RGB -> float32 NCHW normalised as the contract says."""
-    x: Any = images.astype(np.float32) * np.float32(1 / 255)
-    x = (x - np.asarray(MEAN, np.float32)) / np.asarray(STD, np.float32)
-    return np.ascontiguousarray(x.transpose(0, 3, 1, 2))
-
-
-# -- the network --------------------------------------------------------------------------------------
-
-OFFSET_SCALE = 32.0  # the offset channels predict pixels / 32 (keeps the raw outputs near 1)
-
-
-def _level_channels(base: int) -> tuple[int, int, int, int]:
-    return base, base * 2, base * 4, base * 6
-
-
-def _input_groups(base: int) -> dict[str, tuple[int, ...]]:
-    """The channel groups concatenated into each decoder convolution (upsampled, skip)."""
-    c1, c2, c3, c4 = _level_channels(base)
-    return {"u3.0.weight": (c4, c3), "u2.0.weight": (c3, c2), "u1.0.weight": (c2, c1), "head.0.0.weight": (c1, 3)}
-
-
-def widen_state(old: dict[str, Any], net: Any) -> dict[str, Any]:
-    """``old`` (a state dict of a narrower ``build_net``) embedded in ``net``'s fresh state so that the
-    wider net computes what the narrow one did (Net2WiderNet): old channels keep their weights, new
-    channels start from ``net``'s initialisation, and the weights from new channels into old ones are
-    zero. Training then grows the new channels from there."""
-    new = net.state_dict()
-    base_old, base_new = int(old["d1.0.weight"].shape[0]), int(new["d1.0.weight"].shape[0])
-    if base_old > base_new:
-        raise TrainError(f"cannot narrow a base-{base_old} network to base {base_new}")
-    groups_old, groups_new = _input_groups(base_old), _input_groups(base_new)
-    out = {}
-    for key, t in new.items():
-        if key not in old:
-            raise TrainError(f"the earlier network has no {key}")
-        o = old[key]
-        t = t.clone()
-        if t.ndim == 0 or o.shape == t.shape:
-            out[key] = o.clone()
-            continue
-        if t.ndim != o.ndim or any(a > b for a, b in zip(o.shape, t.shape, strict=True)):
-            raise TrainError(f"{key}: {tuple(o.shape)} does not fit in {tuple(t.shape)}")
-        if t.ndim == 1:  # BatchNorm weight, bias and running statistics
-            t[: o.shape[0]] = o
-        else:  # convolution [out, in, kh, kw]: old inputs land in each concatenated group's first channels
-            n_out = o.shape[0]
-            t[:n_out] = 0
-            src = dst = 0
-            for g_old, g_new in zip(groups_old.get(key, (o.shape[1],)), groups_new.get(key, (t.shape[1],)),
-                                    strict=True):  # fmt: skip
-                t[:n_out, dst : dst + g_old] = o[:, src : src + g_old]
-                src, dst = src + g_old, dst + g_new
-        out[key] = t
-    return out
-
-
-def build_net(base: int = 16) -> Any:
-    """A small U-Net: 4 levels (1/2 .. 1/16, the last dilated), bilinear upsampling, a light head at the
-    working resolution that also sees the input image (sharp edges). Four output channels: stock logit,
-    centre heatmap (linear), offset x and y (/ OFFSET_SCALE). ~0.4 M parameters at base 16."""
-    import torch
-    from torch import nn
-    from torch.nn import functional as F  # noqa: N812
-
-    def block(cin: int, cout: int, stride: int = 1, dilation: int = 1) -> nn.Sequential:
-        return nn.Sequential(
-            nn.Conv2d(cin, cout, 3, stride, padding=dilation, dilation=dilation, bias=False),
-            nn.BatchNorm2d(cout),
-            nn.ReLU(inplace=True),
-        )
-
-    c1, c2, c3, c4 = _level_channels(base)
-
-    class UNet(nn.Module):
-        def __init__(self) -> None:
-            super().__init__()
-            self.d1 = block(3, c1, 2)  # 1/2
-            self.d2 = nn.Sequential(block(c1, c2, 2), block(c2, c2))  # 1/4
-            self.d3 = nn.Sequential(block(c2, c3, 2), block(c3, c3))  # 1/8
-            self.d4 = nn.Sequential(
-                block(c3, c4, 2), block(c4, c4, dilation=2), block(c4, c4, dilation=4)
-            )  # 1/16
-            self.u3 = block(c4 + c3, c3)
-            self.u2 = block(c3 + c2, c2)
-            self.u1 = block(c2 + c1, c1)
-            self.head = nn.Sequential(block(c1 + 3, 12), nn.Conv2d(12, 4, 1))
-
-        @staticmethod
-        def up(x: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
-            return F.interpolate(x, size=like.shape[-2:], mode="bilinear", align_corners=False)
-
-        def forward(self, x: torch.Tensor) -> torch.Tensor:
-            e1 = self.d1(x)
-            e2 = self.d2(e1)
-            e3 = self.d3(e2)
-            e4 = self.d4(e3)
-            y = self.u3(torch.cat([self.up(e4, e3), e3], 1))
-            y = self.u2(torch.cat([self.up(y, e2), e2], 1))
-            y = self.u1(torch.cat([self.up(y, e1), e1], 1))
-            return self.head(torch.cat([self.up(y, x), x], 1))  # [N, 4, h, w]
-
-    return UNet()
-
-
 # -- training -----------------------------------------------------------------------------------------
-
-
-def _import_torch() -> Any:
-    try:
-        import torch
-    except ImportError as err:
-        raise TrainError("training needs torch: pip install 'vinemap[train]' (torch==2.13.0)") from err
-    return torch
 
 
 def predict(net: Any, images: np.ndarray, batch: int = 16) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -452,6 +296,93 @@ def _contract(cfg: TrainConfig, threshold: float, center_threshold: float, descr
     )  # fmt: skip
 
 
+def _init_net(torch: Any, cfg: TrainConfig, data: Dataset, log: Callable[[str], None]) -> Any:
+    """``build_net(cfg.base)``, fresh or from ``cfg.init``: a ``.pt`` state dict, or an ONNX export
+    (its folded weights unfolded on the training images' statistics), widened when narrower."""
+    net = build_net(cfg.base)
+    if not cfg.init:
+        return net
+    try:
+        if str(cfg.init).lower().endswith(".onnx"):
+            base = onnx_base(cfg.init)
+            inner = build_net(base)
+            batches = [data.images[i : i + 8] for i in range(0, min(len(data.images), 64), 8)]
+            state = state_from_onnx(cfg.init, inner, batches)
+        else:
+            state = torch.load(cfg.init, map_location="cpu", weights_only=True)
+        if state["d1.0.weight"].shape[0] != cfg.base:
+            state = widen_state(state, net)
+            log(f"widened {cfg.init} to base {cfg.base}")
+        net.load_state_dict(state)
+    except (OSError, RuntimeError, KeyError, ValueError) as err:
+        raise TrainError(f"cannot start from {cfg.init}: {err}") from err
+    log(f"starting from {cfg.init}")
+    return net
+
+
+def _sample(rng: np.random.Generator, data: Dataset, i: int, cfg: TrainConfig) -> tuple[np.ndarray, ...]:
+    """One augmented training sample (image, mask, centre heatmap, offsets + weights) of image ``i``;
+    a close-up crop becomes, ``cfg.mosaic`` of the time, a mosaic of 2 to 12 crops."""
+    img, tgt, ids = data.images[i], data.targets[i], data.ids[i]
+    if data.crops[i] and rng.random() < cfg.mosaic:
+        pool = np.flatnonzero(data.crops)
+        grid = ((2, 1), (2, 2), (3, 2), (3, 3), (4, 3))[int(rng.integers(0, 5))]
+        picks = np.concatenate([[i], rng.choice(pool, grid[0] * grid[1] - 1)])
+        img, tgt, ids = mosaic(rng, data.images, data.targets, data.ids, picks, grid)
+    img, m, ids = augment(rng, img, tgt, ids, cfg.crop)
+    heat, off = make_targets(ids, cfg.sigma_px, cfg.min_instance_px // 4)
+    return img, m, heat, np.concatenate([off, offset_weights(ids)[None]])
+
+
+def _lr(cfg: TrainConfig, step: int, frac: float) -> float:
+    """Warm-up over 50 steps, then a cosine to 2 % over the budget (time, or steps when given)."""
+    if cfg.steps:
+        frac = step / cfg.steps
+    return cfg.lr * min(1.0, (step + 1) / 50) * (0.02 + 0.98 * 0.5 * (1 + math.cos(math.pi * min(frac, 1.0))))
+
+
+def _fit(torch: Any, net: Any, cfg: TrainConfig, train_set: Dataset, val_set: Dataset | None,
+         rng: np.random.Generator, dev: Any, log: Callable[[str], None]) -> tuple[int, int]:  # fmt: skip
+    """The training loop; returns (steps, epochs)."""
+    opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    budget = cfg.minutes * 60.0
+    t0 = last_val = time.monotonic()
+    step = epoch = 0
+    n = len(train_set.images)
+    batch = min(cfg.batch, n)
+    losses: list[list[float]] = []
+    while True:
+        order = rng.permutation(n)
+        for start in range(0, n - batch + 1, batch):
+            elapsed = time.monotonic() - t0
+            if elapsed >= budget or (cfg.steps is not None and step >= cfg.steps):
+                return step, epoch
+            for g in opt.param_groups:
+                g["lr"] = _lr(cfg, step, elapsed / budget)
+            xs, ms, hs, os_ = zip(*(_sample(rng, train_set, int(i), cfg) for i in order[start : start + batch]),
+                                  strict=True)  # fmt: skip
+            net.train()
+            parts = _loss(torch, net(torch.from_numpy(to_input(np.stack(xs))).to(dev)),
+                          torch.from_numpy(np.stack(ms))[:, None].to(dev), torch.from_numpy(np.stack(hs))[:, None].to(dev),
+                          torch.from_numpy(np.stack(os_)).to(dev))  # fmt: skip
+            opt.zero_grad(set_to_none=True)
+            (parts[0] + parts[1] + parts[2]).backward()
+            opt.step()
+            losses.append([float(p.detach()) for p in parts])
+            step += 1
+            if step % 25 == 0:
+                m_seg, m_heat, m_off = np.mean(losses[-25:], axis=0)
+                log(f"step {step} epoch {epoch} loss mask {m_seg:.3f} centre {m_heat:.3f} offset {m_off:.3f} "
+                    f"lr {opt.param_groups[0]['lr']:.2e} {elapsed:.0f}/{budget:.0f} s")  # fmt: skip
+            if val_set is not None and time.monotonic() - last_val >= cfg.val_every_s:
+                f = _score(val_set, predict(net, val_set.images), _contract(cfg, 0.5, 0.2, ""))
+                log(f"validation at step {step}: " + ", ".join(f"{k} {v:.4f}" for k, v in f.items()))
+                last_val = time.monotonic()
+        epoch += 1
+        if cfg.epochs is not None and epoch >= cfg.epochs:
+            return step, epoch
+
+
 def train(
     data: Sequence[str | Path],
     out: str | Path,
@@ -472,105 +403,35 @@ def train(
     t_load = time.monotonic()
     train_set = load_dataset(data, size, image_root, log)
     val_set = load_dataset(val, size, image_root, log) if val else None
-    log(f"{len(train_set.images)} training images, {len(val_set.images) if val_set else 0} validation images "
-        f"at {size[0]}x{size[1]}, loaded in {time.monotonic() - t_load:.0f} s")  # fmt: skip
-    net = build_net(cfg.base)
-    if cfg.init:
-        try:
-            state = torch.load(cfg.init, map_location="cpu", weights_only=True)
-            if state["d1.0.weight"].shape[0] != cfg.base:
-                state = widen_state(state, net)
-                log(f"widened {cfg.init} to base {cfg.base}")
-            net.load_state_dict(state)
-        except (OSError, RuntimeError, KeyError) as err:
-            raise TrainError(f"cannot continue from {cfg.init}: {err}") from err
-        log(f"continuing from {cfg.init}")
-    net = net.to(dev)
+    log(f"{len(train_set.images)} training images ({int(train_set.crops.sum())} close-up crops), "
+        f"{len(val_set.images) if val_set else 0} validation images at {size[0]}x{size[1]}, "
+        f"loaded in {time.monotonic() - t_load:.0f} s")  # fmt: skip
+    net = _init_net(torch, cfg, train_set, log).to(dev)
     n_params = sum(p.numel() for p in net.parameters())
-    opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    budget = cfg.minutes * 60.0
     t0 = time.monotonic()
-    step = epoch = 0
-    n = len(train_set.images)
-    batch = min(cfg.batch, n)
-    last_val = t0
-    losses: list[list[float]] = []
-    done = False
-    while not done:
-        order = rng.permutation(n)
-        for start in range(0, n - batch + 1, batch):
-            elapsed = time.monotonic() - t0
-            if elapsed >= budget:
-                done = True
-                break
-            frac = elapsed / budget
-            warm = min(1.0, (step + 1) / 50)
-            for g in opt.param_groups:
-                g["lr"] = cfg.lr * warm * (0.02 + 0.98 * 0.5 * (1 + math.cos(math.pi * frac)))
-            xs, ms, hs, os_ = [], [], [], []
-            for i in order[start : start + batch]:
-                img, m, ids = augment(
-                    rng, train_set.images[i], train_set.targets[i], train_set.ids[i], cfg.crop
-                )
-                heat, off = make_targets(ids, cfg.sigma_px, cfg.min_instance_px // 4)
-                xs.append(img)
-                ms.append(m)
-                hs.append(heat)
-                os_.append(np.concatenate([off, offset_weights(ids)[None]]))
-            x = torch.from_numpy(to_input(np.stack(xs))).to(dev)
-            mask_t = torch.from_numpy(np.stack(ms))[:, None].to(dev)
-            heat_t = torch.from_numpy(np.stack(hs))[:, None].to(dev)
-            off_t = torch.from_numpy(np.stack(os_)).to(dev)
-            net.train()
-            parts = _loss(torch, net(x), mask_t, heat_t, off_t)
-            loss = parts[0] + parts[1] + parts[2]
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            losses.append([float(p.detach()) for p in parts])
-            step += 1
-            if step % 50 == 0:
-                m_seg, m_heat, m_off = np.mean(losses[-50:], axis=0)
-                log(f"step {step} epoch {epoch} loss mask {m_seg:.3f} centre {m_heat:.3f} offset {m_off:.3f} "
-                    f"lr {opt.param_groups[0]['lr']:.2e} {elapsed:.0f}/{budget:.0f} s")  # fmt: skip
-            if val_set is not None and time.monotonic() - last_val >= cfg.val_every_s:
-                f = _score(val_set, predict(net, val_set.images), _contract(cfg, 0.5, 0.2, ""))
-                log(f"validation at step {step}: " + ", ".join(f"{k} {v:.4f}" for k, v in f.items()))
-                last_val = time.monotonic()
-        epoch += 1
-        if cfg.epochs is not None and epoch >= cfg.epochs:
-            done = True
+    step, epoch = _fit(torch, net, cfg, train_set, val_set, rng, dev, log)
+    seconds = time.monotonic() - t0
     pick = val_set or train_set
-    maps = predict(net, pick.images)
-    params, figures = pick_thresholds(pick, maps, _contract(cfg, 0.5, 0.2, ""))
+    params, figures = pick_thresholds(pick, predict(net, pick.images), _contract(cfg, 0.5, 0.2, ""))
     log(f"thresholds {params} on {'validation' if val_set else 'training'} images: "
         + ", ".join(f"{k} {v:.4f}" for k, v in figures.items()))  # fmt: skip
-    threshold, center_threshold = params["threshold"], params["center_threshold"]
     description = (
         f"U-Net (base {cfg.base}, {n_params} parameters) with centre/offset grouping, trained "
-        f"{time.strftime('%Y-%m-%d')} on {n} images for {step} steps; synthetic-vineyard renders, not real vineyards"
+        f"{time.strftime('%Y-%m-%d')} on {len(train_set.images)} images ({int(train_set.crops.sum())} close-up "
+        f"crops) for {step} steps" + (f" from {Path(cfg.init).name}" if cfg.init else "")
     )
-    contract = replace(
-        _contract(cfg, threshold, center_threshold, description), center_nms_px=int(params["center_nms_px"])
-    )
+    contract = replace(_contract(cfg, params["threshold"], params["center_threshold"], description),
+                       center_nms_px=int(params["center_nms_px"]))  # fmt: skip
     out = Path(out)
     net = net.cpu()  # export and the onnxruntime check run on the CPU
     export_onnx(net, out, contract, sample=pick.images[: min(4, len(pick.images))])
     torch.save(net.state_dict(), out.with_suffix(".pt"))  # to continue training (--init)
     return {
-        "model": str(out),
-        "bytes": out.stat().st_size,
-        "parameters": int(n_params),
-        "steps": step,
-        "epochs": epoch,
-        "train_images": n,
-        "val_images": len(val_set.images) if val_set else 0,
-        "threshold": threshold,
-        "center_threshold": center_threshold,
-        "working_res_figures": figures,
-        "seconds": round(time.monotonic() - t0, 1),
-        "config": asdict(cfg),
-    }
+        "model": str(out), "bytes": out.stat().st_size, "parameters": int(n_params), "steps": step,
+        "epochs": epoch, "train_images": len(train_set.images), "val_images": len(val_set.images) if val_set else 0,
+        "threshold": params["threshold"], "center_threshold": params["center_threshold"],
+        "working_res_figures": figures, "seconds": round(seconds, 1), "config": asdict(cfg),
+    }  # fmt: skip
 
 
 def _device(torch: Any, name: str) -> Any:
@@ -581,85 +442,3 @@ def _device(torch: Any, name: str) -> Any:
     if dev.type == "cuda" and not torch.cuda.is_available():
         raise TrainError(f"device {name!r}: this torch build sees no CUDA GPU (torch {torch.__version__})")
     return dev
-
-
-HARD_PIXEL_SHARE = 0.05  # the mask loss adds the mean BCE of each image's hardest 5 % of pixels
-CENTRE_PEAK_WEIGHT = 4.0  # heatmap errors near a centre count up to 1 + this (small stocks' peaks)
-OFFSET_LOSS_WEIGHT = 0.04  # per pixel of L1: the votes decide more of the grouping than the peaks do
-
-
-def _loss(torch: Any, y: Any, mask: Any, heat: Any, off: Any) -> tuple[Any, Any, Any]:
-    """Mask: BCE + BCE of the hardest pixels + soft Dice (stocks are a small share of the picture; Dice
-    keeps thin arms in play, the hard pixels are posts, trunk shadows and edges that a mean BCE forgives).
-    Centre: MSE x 200 on the heatmap, weighted up near the centres (a missing peak merges its stock
-    into a neighbour); offsets: L1 x OFFSET_LOSS_WEIGHT in pixels, weighted by ``off``'s third channel
-    (``offset_weights``: pixels and stocks in equal parts)."""
-    logits = y[:, :1]
-    per_px = torch.nn.functional.binary_cross_entropy_with_logits(logits, mask, reduction="none").flatten(1)
-    k = max(1, int(HARD_PIXEL_SHARE * per_px.shape[1]))
-    bce = per_px.mean() + torch.topk(per_px, k, dim=1).values.mean()
-    p = torch.sigmoid(logits)
-    inter = (p * mask).sum(dim=(1, 2, 3))
-    dice = 1 - (2 * inter + 1) / (p.sum(dim=(1, 2, 3)) + mask.sum(dim=(1, 2, 3)) + 1)
-    heat_loss = 200.0 * torch.mean((y[:, 1:2] - heat) ** 2 * (1 + CENTRE_PEAK_WEIGHT * heat))
-    weight = off[:, 2:3]
-    l1 = (torch.abs(y[:, 2:4] * OFFSET_SCALE - off[:, :2]) * weight).sum() / weight.sum().clamp(min=1e-6)
-    return bce + dice.mean(), heat_loss, OFFSET_LOSS_WEIGHT * l1
-
-
-# -- export -------------------------------------------------------------------------------------------
-
-
-def export_onnx(
-    net: Any, path: str | Path, contract: ModelContract, sample: np.ndarray | None = None
-) -> Path:
-    """Export ``net`` (4 raw channels) as an ONNX probability model with centre/offset grouping and
-    ``contract`` in its metadata; check that
-    onnxruntime agrees with torch on ``sample`` before the file replaces ``path``."""
-    import warnings
-
-    import onnx
-    import onnxruntime as ort
-
-    torch = _import_torch()
-
-    class Heads(torch.nn.Module):  # type: ignore[name-defined]
-        def __init__(self, inner: Any) -> None:
-            super().__init__()
-            self.inner = inner
-
-        def forward(self, x: Any) -> Any:
-            y = self.inner(x)
-            return torch.sigmoid(y[:, 0:1]), y[:, 1:2].clamp(0, 1), y[:, 2:4] * OFFSET_SCALE
-
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".part")
-    wrapped = Heads(net).eval()
-    dummy = torch.zeros(1, 3, contract.height, contract.width)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        torch.onnx.export(
-            wrapped, (dummy,), str(tmp), dynamo=False, opset_version=17, input_names=["image"],
-            output_names=["prob", "center", "offset"], do_constant_folding=True,
-            dynamic_axes={"image": {0: "n"}, "prob": {0: "n"}, "center": {0: "n"}, "offset": {0: "n"}},
-        )  # fmt: skip
-    model = onnx.load(str(tmp))
-    del model.metadata_props[:]
-    onnx.helper.set_model_props(model, contract.to_metadata())
-    onnx.checker.check_model(model)
-    onnx.save(model, str(tmp))
-    if sample is not None and len(sample):
-        x = to_input(sample)
-        with torch.no_grad():
-            want = [t.numpy() for t in wrapped(torch.from_numpy(x))]
-        sess = ort.InferenceSession(str(tmp), providers=["CPUExecutionProvider"])
-        got = sess.run(["prob", "center", "offset"], {"image": x})
-        err = max(
-            float(np.abs(g - w).max() / max(1.0, np.abs(w).max())) for g, w in zip(got, want, strict=True)
-        )
-        if err > 1e-3:
-            tmp.unlink()
-            raise TrainError(f"onnxruntime disagrees with torch after export (max error {err:.2e})")
-    os.replace(tmp, path)
-    return path

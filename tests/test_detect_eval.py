@@ -12,7 +12,8 @@ from click.testing import CliRunner
 
 from processing.coco import CocoError, load_coco, polygons_mask, rle_decode, rle_encode, segmentation_mask
 from processing.detect import DetectError, Detector, mask_name
-from processing.detect_eval import _Scored, average_precision, evaluate, load_samples, match_image
+from processing.detect_eval import _Scored, average_precision, evaluate, match_image
+from processing.labels import load_samples
 from processing.model_contract import ModelContract
 from tests.detect_models import H, W, red_blobs, red_probability_model
 from vinemap.cli import main
@@ -350,8 +351,11 @@ def test_offset_loss_gives_a_small_stock_the_weight_of_a_large_one() -> None:
     assert offset_weights(np.zeros((4, 4), np.uint16)).sum() == 0
 
 
-def test_augmentation_never_shows_a_stock_twice() -> None:
+def test_augmentation_never_shows_a_stock_twice(monkeypatch: pytest.MonkeyPatch) -> None:
+    import processing.detect_augment
     from processing.train_detect import augment
+
+    monkeypatch.setattr(processing.detect_augment, "OCCLUDE_P", 0.0)  # a leaf in front splits a trunk's rows
 
     img = np.full((48, 64, 3), 90, np.uint8)
     ids = np.zeros((48, 64), np.uint16)

@@ -88,7 +88,8 @@ def eval_cmd(model: Path | None, data: tuple[Path, ...], image_root: Path | None
     """Mask IoU, stock-level precision/recall and AP50 on labelled DATA: synthetic pass folders (images/,
     masks/, ids/), a folder of them, or COCO instance JSON. The last line is one JSON object."""
     from processing.detect import DetectError, Detector
-    from processing.detect_eval import evaluate, load_samples
+    from processing.detect_eval import evaluate
+    from processing.labels import load_samples
 
     try:
         samples = [s for d in data for s in load_samples(d, image_root)]
@@ -117,21 +118,23 @@ def eval_cmd(model: Path | None, data: tuple[Path, ...], image_root: Path | None
 
 
 @detect.command("train")
-@click.argument("data", nargs=-1, required=True, type=click.Path(exists=True, path_type=Path))
+@click.argument("data", nargs=-1, type=click.Path(exists=True, path_type=Path))
+@click.option("--data", "more_data", multiple=True, type=click.Path(exists=True, path_type=Path),
+              help="Labelled data, as the arguments (repeatable): e.g. your own labels, MY_LABELS.")  # fmt: skip
 @click.option("--out", "-o", "out", required=True, type=click.Path(dir_okay=False, path_type=Path),
               help="ONNX file to write (with the vinemap contract in its metadata).")  # fmt: skip
 @click.option("--val", "val", multiple=True, type=click.Path(exists=True, path_type=Path),
               help="Held-out labelled data, reported during training (repeatable).")  # fmt: skip
-@click.option("--size", default="320x240", show_default=True, help="Working resolution WxH of the network.")
+@click.option("--size", default=None,
+              help="Working resolution WxH of the network [default: the --init model's, else 320x240].")  # fmt: skip
 @click.option("--minutes", type=float, default=15.0, show_default=True, help="Training time budget.")
+@click.option("--steps", type=int, default=None, help="Stop after this many steps (the schedule runs over them).")
 @click.option("--epochs", type=int, default=None, help="Stop after this many epochs (default: by time only).")
 @click.option("--batch", type=int, default=8, show_default=True)
-@click.option(
-    "--crop",
-    default="256x192",
-    show_default=True,
-    help="Training crop WxH of the working-size images, or 'none'.",
-)
+@click.option("--crop", default="256x192", show_default=True,
+              help="Training crop WxH of the working-size images, or 'none'.")  # fmt: skip
+@click.option("--mosaic", type=float, default=0.5, show_default=True,
+              help="Share of close-up crops (images under the working size) trained as a mosaic of crops.")  # fmt: skip
 @click.option(
     "--val-every", type=float, default=300.0, show_default=True, help="Seconds between validation reports."
 )
@@ -142,32 +145,85 @@ def eval_cmd(model: Path | None, data: tuple[Path, ...], image_root: Path | None
               help="torch device of the network, e.g. cuda (a GPU; augmentation stays on the CPU).")  # fmt: skip
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--init", "init", type=click.Path(exists=True, dir_okay=False), default=None,
-              help="Continue from the .pt weights an earlier run wrote beside its ONNX file; a narrower "
-                   "network's (smaller --width) is widened into this one, computing what it did.")  # fmt: skip
+              help="Start from a model: an exported .onnx (e.g. the shipped processing/models/stock_seg.onnx, to "
+                   "fine-tune it on your labels) or the .pt an earlier run wrote beside its ONNX; a narrower "
+                   "network (smaller --width) is widened into this one, computing what it did.")  # fmt: skip
 @click.option("--image-root", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="Folder of a COCO file's images.")  # fmt: skip
-def train_cmd(data: tuple[Path, ...], out: Path, val: tuple[Path, ...], size: str, minutes: float,
-              epochs: int | None, batch: int, crop: str, val_every: float, lr: float, base: int,
-              threads: int | None, device: str, seed: int, init: str | None,
-              image_root: Path | None) -> None:  # fmt: skip
-    """Train a small U-Net on labelled DATA (synthetic pass folders or COCO JSON) and export it to
-    ONNX. Needs the [train] extra (pip install torch==2.13.0)."""
+def train_cmd(data: tuple[Path, ...], more_data: tuple[Path, ...], out: Path, val: tuple[Path, ...],
+              size: str | None, minutes: float, steps: int | None, epochs: int | None, batch: int, crop: str,
+              mosaic: float, val_every: float, lr: float, base: int, threads: int | None, device: str, seed: int,
+              init: str | None, image_root: Path | None) -> None:  # fmt: skip
+    """Train (or fine-tune, with --init) a small U-Net on labelled DATA and export it to ONNX. DATA: synthetic
+    pass folders, COCO JSON, folders of <image>_mask.png semantic masks (Roboflow), YOLO folders (boxes
+    become masks by GrabCut). Needs the [train] extra (pip install torch==2.13.0)."""
     from processing.train_detect import TrainConfig, TrainError, train
 
+    sources = list(data) + list(more_data)
+    if not sources:
+        raise click.UsageError("no labelled data: give DATA arguments or --data")
+    if size is None and init and init.lower().endswith(".onnx"):
+        from processing.model_contract import ModelContractError, load_contract
+
+        try:
+            contract, _ = load_contract(Path(init))
+        except ModelContractError as err:
+            raise click.ClickException(str(err)) from err
+        size = f"{contract.width}x{contract.height}"
     try:
-        w, h = (int(v) for v in size.lower().split("x"))
+        w, h = (int(v) for v in (size or "320x240").lower().split("x"))
         crop_wh = None if crop.lower() == "none" else tuple(int(v) for v in crop.lower().split("x"))
         if crop_wh is not None and len(crop_wh) != 2:
             raise ValueError
     except ValueError as err:
         raise click.BadParameter("expected WxH, e.g. 320x240") from err
     cfg = TrainConfig(width=w, height=h, minutes=minutes, epochs=epochs, batch=batch, lr=lr, base=base,
-                      threads=threads, seed=seed, crop=crop_wh, val_every_s=val_every, init=init, device=device)  # type: ignore[arg-type]  # fmt: skip
+                      threads=threads, seed=seed, crop=crop_wh, val_every_s=val_every, init=init, device=device,  # type: ignore[arg-type]
+                      steps=steps, mosaic=mosaic)  # fmt: skip
     try:
-        result = train(list(data), out, cfg, val=list(val), image_root=image_root, log=click.echo)
+        result = train(sources, out, cfg, val=list(val), image_root=image_root, log=click.echo)
     except TrainError as err:
         raise click.ClickException(str(err)) from err
     click.echo(json.dumps(result))
+
+
+@detect.command("label")
+@_model_option("ONNX model that scores and pre-labels the frames (default: the shipped one).")
+@click.argument("images", nargs=-1, required=True, type=click.Path(exists=True, path_type=Path))
+@click.option("--out", "-o", "out", required=True, type=click.Path(file_okay=False, path_type=Path),
+              help="Folder for images/ (the picked frames) and annotations.json (COCO pre-labels).")  # fmt: skip
+@click.option("--n", "n", type=int, default=20, show_default=True, help="Frames to pick.")
+@click.option("--threads", type=int, default=None, help="onnxruntime intra-op threads (default: all cores).")
+def label_cmd(model: Path | None, images: tuple[Path, ...], out: Path, n: int, threads: int | None) -> None:
+    """Pick the N frames of IMAGES most worth labelling (the model's least certain, one per stretch of the
+    row in capture order), pre-label them with the model and write COCO for CVAT or Label Studio. Correct
+    the polygons there, then: vinemap detect train --init MODEL --data OUT/annotations.json."""
+    from processing.detect import DetectError, Detector, list_images
+    from processing.detect_label import pick_frames, score_frames, write_prelabels
+
+    if n <= 0:
+        raise click.BadParameter("must be positive", param_hint="--n")
+    try:
+        paths = [p for arg in images for p in (list_images(arg) if arg.is_dir() else [arg])]
+        if not paths:
+            raise click.ClickException("no images found")
+        detector = Detector(model, threads=threads)
+        bar = _Bar(len(paths), "score", "img")
+        try:
+            scores = score_frames(detector, paths, bar)
+        finally:
+            bar.close()
+        picked = pick_frames(scores, n)
+        bar = _Bar(len(picked), "pre-label", "img")
+        try:
+            path = write_prelabels(detector, picked, out, bar)
+        finally:
+            bar.close()
+    except DetectError as err:
+        raise click.ClickException(str(err)) from err
+    for s in picked:
+        click.echo(f"{s.path.name}: uncertainty {s.uncertainty:.4f} bits/px, {s.stocks} stocks pre-labelled")
+    click.echo(json.dumps({"picked": len(picked), "of": len(paths), "annotations": str(path)}))
 
 
 @detect.command("tune")
