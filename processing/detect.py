@@ -27,7 +27,8 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from processing.model_contract import DetectError, ModelContract, ModelContractError, load_contract
+from processing.detect_grouping import components, drop_small, group_by_centers, tile_starts
+from processing.model_contract import DetectError, ModelContractError, load_contract
 
 logger = logging.getLogger(__name__)
 
@@ -308,8 +309,8 @@ class Detector:
         ph, pw = max(h, c.height), max(w, c.width)
         if (ph, pw) != (h, w):  # smaller than one tile: pad
             rgb = np.pad(rgb, ((0, ph - h), (0, pw - w), (0, 0)), mode="reflect")
-        ys = _tile_starts(ph, c.height, c.tile_overlap)
-        xs = _tile_starts(pw, c.width, c.tile_overlap)
+        ys = tile_starts(ph, c.height, c.tile_overlap)
+        xs = tile_starts(pw, c.width, c.tile_overlap)
         prob = np.zeros((ph, pw), np.float32)
         tiles = [(y, x) for y in ys for x in xs]
         for start in range(0, len(tiles), self.batch):
@@ -355,7 +356,7 @@ class Detector:
             grid, scores = group_by_centers(fg, prob, maps.center, maps.offset, c)
         else:
             grid, scores = components(fg, prob)
-        grid, scores = _drop_small(grid, scores, c.min_instance_px)
+        grid, scores = drop_small(grid, scores, c.min_instance_px)
         sx, sy = width / gw, height / gh
         instances = _grid_instances(grid, scores, sx, sy)
         if grid.max() == 0:
@@ -433,66 +434,6 @@ def _average(maps: _Maps, mirrored: _Maps) -> _Maps:
     return _Maps(prob, 0.5 * (maps.center + mirrored.center[:, ::-1]), 0.5 * (maps.offset + offset))
 
 
-def components(fg: np.ndarray, prob: np.ndarray) -> tuple[np.ndarray, list[float]]:
-    """8-connected components of ``fg``; score = mean probability."""
-    import cv2
-
-    n, labels = cv2.connectedComponents(fg.astype(np.uint8), connectivity=8, ltype=cv2.CV_32S)
-    sums = np.bincount(labels.ravel(), weights=prob.ravel(), minlength=n)
-    counts = np.bincount(labels.ravel(), minlength=n)
-    return labels, [float(sums[k] / max(counts[k], 1)) for k in range(1, n)]
-
-
-def center_peaks(center: np.ndarray, threshold: float, nms_px: int, max_k: int) -> np.ndarray:
-    """(K, 2) x, y of the heatmap's local maxima >= threshold, strongest first, >= nms_px apart."""
-    import cv2
-
-    k = nms_px | 1
-    local = center >= cv2.dilate(center, np.ones((k, k), np.uint8))
-    ys, xs = np.nonzero(local & (center >= threshold))
-    order = np.argsort(-center[ys, xs], kind="stable")
-    kept: list[tuple[int, int]] = []
-    for i in order:
-        x, y = int(xs[i]), int(ys[i])
-        if all((x - a) ** 2 + (y - b) ** 2 >= nms_px**2 for a, b in kept):  # plateaus give twins
-            kept.append((x, y))
-            if len(kept) >= max_k:
-                break
-    return np.asarray(kept, np.float32).reshape(-1, 2)
-
-
-def group_by_centers(
-    fg: np.ndarray, prob: np.ndarray, center: np.ndarray, offset: np.ndarray, c: ModelContract
-) -> tuple[np.ndarray, list[float]]:
-    """Each stock pixel joins the centre peak nearest to (pixel + its offset); score = peak x mean prob."""
-    peaks = center_peaks(center, c.center_threshold, c.center_nms_px, c.max_instances)
-    if not len(peaks):
-        return components(fg, prob)
-    ys, xs = np.nonzero(fg)
-    tx = xs + offset[0, ys, xs]
-    ty = ys + offset[1, ys, xs]
-    d2 = (tx[:, None] - peaks[None, :, 0]) ** 2 + (ty[:, None] - peaks[None, :, 1]) ** 2
-    owner = np.argmin(d2, axis=1) if len(ys) else np.zeros(0, np.int64)
-    labels = np.zeros(fg.shape, np.int32)
-    labels[ys, xs] = owner + 1
-    n = len(peaks) + 1
-    sums = np.bincount(labels.ravel(), weights=prob.ravel(), minlength=n)
-    counts = np.bincount(labels.ravel(), minlength=n)
-    heat = center[peaks[:, 1].astype(int), peaks[:, 0].astype(int)]
-    return labels, [float(heat[k - 1] * sums[k] / max(counts[k], 1)) for k in range(1, n)]
-
-
-def _drop_small(labels: np.ndarray, scores: list[float], min_px: int) -> tuple[np.ndarray, list[float]]:
-    """Remove empty and small instances, renumber 1..n in order of descending score."""
-    n = len(scores) + 1
-    counts = np.bincount(labels.ravel(), minlength=n)
-    keep = [k for k in range(1, n) if counts[k] > 0 and counts[k] >= min_px]
-    keep.sort(key=lambda k: -scores[k - 1])
-    relabel = np.zeros(n, np.int32)
-    relabel[keep] = np.arange(1, len(keep) + 1)
-    return relabel[labels], [scores[k - 1] for k in keep]
-
-
 def _grid_instances(grid: np.ndarray, scores: list[float], sx: float, sy: float) -> list[Instance]:
     """Instance records in full-image pixels from the grid labels (area, bbox and centroid scaled)."""
     out = []
@@ -506,14 +447,6 @@ def _grid_instances(grid: np.ndarray, scores: list[float], sx: float, sy: float)
             Instance(k, round(score, 4), area, (x0, y0, x1 - x0, y1 - y0), (round(cx, 2), round(cy, 2)))
         )
     return out
-
-
-def _tile_starts(total: int, tile: int, overlap: int) -> list[int]:
-    if total <= tile:
-        return [0]
-    step = max(1, tile - overlap)
-    starts = list(range(0, total - tile, step))
-    return starts + [total - tile]
 
 
 # -- folders of images ---------------------------------------------------------------------------------

@@ -23,11 +23,10 @@ from typing import Any
 
 import numpy as np
 
-from processing.detect import DetectError, list_images, mask_name
+from processing.detect import IMAGE_SUFFIXES, DetectError, list_images, mask_name
 
 logger = logging.getLogger(__name__)
 
-IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp")
 MASK_SUFFIX = "_mask.png"
 
 

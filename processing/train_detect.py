@@ -203,8 +203,8 @@ def _score(data: Dataset, maps: tuple[np.ndarray, np.ndarray, np.ndarray], contr
            min_fraction: float = 0.001) -> dict[str, float]:  # fmt: skip
     """Working-resolution figures of ``contract``'s thresholds on labelled data (as ``vinemap detect
     eval`` counts them, but on the grid): mask IoU, precision, recall, F1."""
-    from processing.detect import _drop_small, group_by_centers
     from processing.detect_eval import match_image
+    from processing.detect_grouping import drop_small, group_by_centers
 
     probs, centers, offsets = maps
     inter = union = tp = fp = n_truth = 0
@@ -214,7 +214,7 @@ def _score(data: Dataset, maps: tuple[np.ndarray, np.ndarray, np.ndarray], contr
         inter += int((fg & t).sum())
         union += int((fg | t).sum())
         grid, scores = group_by_centers(fg, probs[i], centers[i], offsets[i], contract)
-        grid, scores = _drop_small(grid, scores, contract.min_instance_px)
+        grid, scores = drop_small(grid, scores, contract.min_instance_px)
         got, nt, _ = match_image(grid, scores, data.ids[i].astype(np.int32), None, min_fraction * fg.size)
         tp += sum(g.tp for g in got)
         fp += sum(not g.tp for g in got)
@@ -231,24 +231,28 @@ def _score(data: Dataset, maps: tuple[np.ndarray, np.ndarray, np.ndarray], contr
 
 def pick_thresholds(data: Dataset, maps: tuple[np.ndarray, np.ndarray, np.ndarray], base: ModelContract,
                     log: Callable[[str], None] | None = None) -> tuple[dict[str, float], dict[str, float]]:  # fmt: skip
-    """Mask threshold, centre threshold and centre NMS distance that maximise F1 + IoU on ``data``."""
+    """The mask threshold of the best pixel IoU on ``data`` (no grouping needed: cheap), then the centre
+    threshold and centre NMS distance that maximise F1 + IoU at that mask threshold."""
+    probs = maps[0]
+    targets = data.targets >= 0.5
+
+    def iou(thr: float) -> float:
+        fg = probs >= thr
+        return float((fg & targets).sum() / max(int((fg | targets).sum()), 1))
+
+    thr = max((0.4, 0.5, 0.6), key=iou)
     best: tuple[float, dict[str, float], dict[str, float]] | None = None
-    for thr in (0.4, 0.5, 0.6):
-        for cthr in (0.1, 0.2, 0.3, 0.4):
-            for nms in (7, 11, 15, 21):
-                c = replace(base, threshold=thr, center_threshold=cthr, center_nms_px=nms)
-                f = _score(data, maps, c)
-                if log:
-                    log(
-                        f"mask {thr} centre {cthr} nms {nms}: "
-                        + ", ".join(f"{k} {v:.4f}" for k, v in f.items())
-                    )
-                if best is None or f["f1"] + f["iou"] > best[0]:
-                    best = (
-                        f["f1"] + f["iou"],
-                        {"threshold": thr, "center_threshold": cthr, "center_nms_px": nms},
-                        f,
-                    )
+    for cthr in (0.1, 0.2, 0.3, 0.4):
+        for nms in (7, 11, 15, 21):
+            f = _score(data, maps, replace(base, threshold=thr, center_threshold=cthr, center_nms_px=nms))
+            if log:
+                log(f"mask {thr} centre {cthr} nms {nms}: " + ", ".join(f"{k} {v:.4f}" for k, v in f.items()))
+            if best is None or f["f1"] + f["iou"] > best[0]:
+                best = (
+                    f["f1"] + f["iou"],
+                    {"threshold": thr, "center_threshold": cthr, "center_nms_px": nms},
+                    f,
+                )
     assert best is not None
     return best[1], best[2]
 
