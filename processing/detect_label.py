@@ -89,7 +89,7 @@ def _coco_entries(
 ) -> tuple[dict[str, Any], list[dict[str, Any]]]:
     assert det.labels is not None
     h, w = det.labels.shape
-    anns = []
+    anns: list[dict[str, Any]] = []
     for k, inst in enumerate(det.instances, 1):
         polys = instance_polygons(det.labels, k)
         if not polys:

@@ -158,7 +158,13 @@ def box_mask(rgb: np.ndarray, box: tuple[int, int, int, int], iterations: int = 
     bgd, fgd = np.zeros((1, 65), np.float64), np.zeros((1, 65), np.float64)
     try:
         cv2.grabCut(
-            np.ascontiguousarray(rgb[..., ::-1]), seed, None, bgd, fgd, iterations, cv2.GC_INIT_WITH_MASK
+            np.ascontiguousarray(rgb[..., ::-1]),
+            seed,
+            (0, 0, 0, 0),
+            bgd,
+            fgd,
+            iterations,
+            cv2.GC_INIT_WITH_MASK,
         )
         out = (seed == cv2.GC_FGD) | (seed == cv2.GC_PR_FGD)
     except cv2.error:  # one colour only: no model to fit
