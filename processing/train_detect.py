@@ -339,10 +339,14 @@ def _sample(rng: np.random.Generator, data: Dataset, i: int, cfg: TrainConfig) -
 
 
 def _lr(cfg: TrainConfig, step: int, frac: float) -> float:
-    """Warm-up over 50 steps, then a cosine to 2 % over the budget (time, or steps when given)."""
+    """Warm-up over 50 steps (a tenth of a shorter ``cfg.steps``), then a cosine to 2 % over the budget
+    (time, or steps when given)."""
+    warm = 50
     if cfg.steps:
-        frac = step / cfg.steps
-    return cfg.lr * min(1.0, (step + 1) / 50) * (0.02 + 0.98 * 0.5 * (1 + math.cos(math.pi * min(frac, 1.0))))
+        frac, warm = step / cfg.steps, max(1, min(50, cfg.steps // 10))
+    return (
+        cfg.lr * min(1.0, (step + 1) / warm) * (0.02 + 0.98 * 0.5 * (1 + math.cos(math.pi * min(frac, 1.0))))
+    )
 
 
 def _fit(torch: Any, net: Any, cfg: TrainConfig, train_set: Dataset, val_set: Dataset | None,
