@@ -52,7 +52,7 @@ optional
 from __future__ import annotations
 
 import logging
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
@@ -160,50 +160,8 @@ class ModelContract:
         elif resize == "tile" and kind == "instances":
             bad("resize", "tiling is supported for probability models only")
 
-        def num(key: str, default: float, lo: float, hi: float, integer: bool = False) -> float:
-            if key not in vm:
-                return default
-            try:
-                value = int(vm[key]) if integer else float(vm[key])
-            except ValueError:
-                bad(key, "not a number")
-                return default
-            if not lo <= value <= hi:
-                bad(key, f"must lie in [{lo}, {hi}]")
-            return value
-
-        threshold = num("threshold", 0.5, 0.0, 1.0)
-        score_threshold = num("score_threshold", 0.5, 0.0, 1.0)
-        mask_threshold = num("mask_threshold", 0.5, 0.0, 1.0)
-        stock_channel = int(num("stock_channel", 0, 0, 1 << 16, integer=True))
-        center_threshold = num("center_threshold", 0.2, 0.0, 1.0)
-        center_nms_px = int(num("center_nms_px", 7, 1, 255, integer=True))
-        max_instances = int(num("max_instances", 64, 1, 65535, integer=True))
-        grouping = [k for k in ("center_output", "offset_output") if vm.get(k)]
-        if len(grouping) == 1:
-            bad(grouping[0], "center_output and offset_output come together")
-        elif grouping and kind != "probability":
-            bad("center_output", "centre grouping belongs to probability models")
-        elif grouping and resize != "resize":
-            bad("center_output", "centre grouping needs the resize policy (offsets do not cross tiles)")
-        min_instance_px = int(num("min_instance_px", 0, 0, 1 << 40, integer=True))
-        tile_overlap = 32
-        if resize == "tile":  # only a tiling model's overlap must fit inside its tiles
-            tile_overlap = int(
-                num(
-                    "tile_overlap",
-                    min(32, min(width, height) // 4),
-                    0,
-                    max(0, min(width, height) - 1),
-                    integer=True,
-                )
-            )
-        max_batch = int(num("max_batch", 8 if kind == "probability" else 1, 1, 1024, integer=True))
+        numbers = _numbers(vm, bad, kind, resize, width, height)
         flip_average = vm.get("flip_average", "0") == "1"
-        if vm.get("flip_average", "0") not in ("0", "1"):
-            bad("flip_average", "expected '0' or '1'")
-        elif flip_average and (kind != "probability" or resize != "resize"):
-            bad("flip_average", "mirror averaging belongs to probability models with the resize policy")
         if errors:
             raise ModelContractError(f"{source} has an invalid vinemap model contract: " + "; ".join(errors))
         known = set(BASE_KEYS) | {k for keys in KIND_KEYS.values() for k in keys} | {
@@ -220,26 +178,17 @@ class ModelContract:
             layout=layout,  # type: ignore[arg-type]
             output=kind,  # type: ignore[arg-type]
             resize=resize,  # type: ignore[arg-type]
-            threshold=threshold,
-            score_threshold=score_threshold,
-            mask_threshold=mask_threshold,
             input_name=vm.get("input_name") or None,
             probability_output=vm.get("probability_output") or None,
-            stock_channel=stock_channel,
             center_output=vm.get("center_output") or None,
             offset_output=vm.get("offset_output") or None,
-            center_threshold=center_threshold,
-            center_nms_px=center_nms_px,
-            max_instances=max_instances,
             masks_output=vm.get("masks_output", "masks"),
             scores_output=vm.get("scores_output", "scores"),
-            min_instance_px=min_instance_px,
-            tile_overlap=tile_overlap,
-            max_batch=1 if kind == "instances" else max_batch,
             flip_average=flip_average,
             name=vm.get("name", ""),
             description=vm.get("description", ""),
             extra={k: v for k, v in vm.items() if k not in known},
+            **numbers,  # type: ignore[arg-type]
         )
 
     def to_metadata(self) -> dict[str, str]:
@@ -423,6 +372,62 @@ class ModelContract:
 class IoNames:
     input: str
     outputs: tuple[str, ...]
+
+
+def _numbers(vm: Mapping[str, str], bad: Callable[[str, str], None], kind: str | None, resize: str, width: int,
+             height: int) -> dict[str, float | int]:  # fmt: skip
+    """The numeric keys of a contract (defaults where absent, ``bad`` where out of range) and the checks of
+    the grouping and mirror-averaging keys, which depend on the output kind and the resize policy."""
+
+    def num(key: str, default: float, lo: float, hi: float, integer: bool = False) -> float:
+        if key not in vm:
+            return default
+        try:
+            value = int(vm[key]) if integer else float(vm[key])
+        except ValueError:
+            bad(key, "not a number")
+            return default
+        if not lo <= value <= hi:
+            bad(key, f"must lie in [{lo}, {hi}]")
+        return value
+
+    threshold = num("threshold", 0.5, 0.0, 1.0)
+    score_threshold = num("score_threshold", 0.5, 0.0, 1.0)
+    mask_threshold = num("mask_threshold", 0.5, 0.0, 1.0)
+    stock_channel = int(num("stock_channel", 0, 0, 1 << 16, integer=True))
+    center_threshold = num("center_threshold", 0.2, 0.0, 1.0)
+    center_nms_px = int(num("center_nms_px", 7, 1, 255, integer=True))
+    max_instances = int(num("max_instances", 64, 1, 65535, integer=True))
+    grouping = [k for k in ("center_output", "offset_output") if vm.get(k)]
+    if len(grouping) == 1:
+        bad(grouping[0], "center_output and offset_output come together")
+    elif grouping and kind != "probability":
+        bad("center_output", "centre grouping belongs to probability models")
+    elif grouping and resize != "resize":
+        bad("center_output", "centre grouping needs the resize policy (offsets do not cross tiles)")
+    min_instance_px = int(num("min_instance_px", 0, 0, 1 << 40, integer=True))
+    tile_overlap = 32
+    if resize == "tile":  # only a tiling model's overlap must fit inside its tiles
+        tile_overlap = int(
+            num(
+                "tile_overlap",
+                min(32, min(width, height) // 4),
+                0,
+                max(0, min(width, height) - 1),
+                integer=True,
+            )
+        )
+    max_batch = int(num("max_batch", 8 if kind == "probability" else 1, 1, 1024, integer=True))
+    if vm.get("flip_average", "0") not in ("0", "1"):
+        bad("flip_average", "expected '0' or '1'")
+    elif vm.get("flip_average") == "1" and (kind != "probability" or resize != "resize"):
+        bad("flip_average", "mirror averaging belongs to probability models with the resize policy")
+    return {
+        "threshold": threshold, "score_threshold": score_threshold, "mask_threshold": mask_threshold,
+        "stock_channel": stock_channel, "center_threshold": center_threshold, "center_nms_px": center_nms_px,
+        "max_instances": max_instances, "min_instance_px": min_instance_px, "tile_overlap": tile_overlap,
+        "max_batch": 1 if kind == "instances" else max_batch,
+    }  # fmt: skip
 
 
 def _floats(text: str, n: int, key: str, bad: object) -> tuple[float, ...]:
