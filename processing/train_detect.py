@@ -243,7 +243,7 @@ def pick_thresholds(data: Dataset, maps: tuple[np.ndarray, np.ndarray, np.ndarra
     thr = max((0.4, 0.5, 0.6), key=iou)
     best: tuple[float, dict[str, float], dict[str, float]] | None = None
     for cthr in (0.1, 0.2, 0.3, 0.4):
-        for nms in (7, 11, 15, 21):
+        for nms in (7, 11, 15, 21, 31, 45):  # the last two for close-ups: one tall trunk, one peak
             f = _score(data, maps, replace(base, threshold=thr, center_threshold=cthr, center_nms_px=nms))
             if log:
                 log(f"mask {thr} centre {cthr} nms {nms}: " + ", ".join(f"{k} {v:.4f}" for k, v in f.items()))
