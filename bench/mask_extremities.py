@@ -70,7 +70,7 @@ def main() -> None:
     ap.add_argument("--step", type=int, default=2, help="every n-th image (default 2)")
     ap.add_argument("--min-px", type=int, default=1500, help="smallest truth stock looked at, pixels")
     args = ap.parse_args()
-    from processing.detect_eval import load_samples
+    from processing.labels import load_samples
     from processing.stages.detect import DEFAULT_MODEL
 
     models = args.model or [DEFAULT_MODEL]
