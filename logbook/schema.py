@@ -304,3 +304,11 @@ def _gnss_date_source(db: sqlite_utils.Database) -> None:
     came from: ``gnss`` (the receiver's RMC/ZDA) or ``host`` (the host clock, for a receiver that never
     sent a date). Rows written before this migration keep NULL."""
     db.table("gnss_fixes").add_column("date_source", str)
+
+
+@migration("0004_trunk_diameter")
+def _trunk_diameter(db: sqlite_utils.Database) -> None:
+    """Each observation carries its stock's trunk diameter (metres), from the cylinder fitted to the trunk's
+    points in that acquisition (``processing.trunk``): girth over the dates, for vigour. NULL where no
+    cylinder fitted (too few trunk points, an arc too flat) and for rows written before."""
+    db.table("stock_observations").add_column("diameter_m", float)

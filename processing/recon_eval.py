@@ -328,14 +328,61 @@ def rigid_from_cameras(cameras: dict[str, Any], truth: dict[str, Any]) -> tuple[
 
 
 def moved(pred: list[dict[str, Any]], R: np.ndarray, t: np.ndarray) -> list[dict[str, Any]]:
-    """Stock entries with centroid and base moved by (R, t)."""
+    """Stock entries with centroid, base and trunk axis moved by (R, t)."""
     out = []
     for p in pred:
         q = dict(p)
         q["centroid"] = (R @ np.asarray(p["centroid"], float) + t).tolist()
         q["base"] = (R @ np.asarray(p["base"], float) + t).tolist()
+        if p.get("trunk"):
+            q["trunk"] = {**p["trunk"], "axis_point": (R @ np.asarray(p["trunk"]["axis_point"], float) + t).tolist()}
         out.append(q)
     return out
+
+
+def truth_trunk(stock: TruthStock, height_m: float, band_m: tuple[float, float] | None = None) -> tuple[np.ndarray, float]:
+    """(axis point at ``height_m`` above the foot, diameter) of a truth stock's trunk: what
+    ``processing.trunk.fit_trunk`` measures. The diameter is the mean of the tube's nominal 2 r over the
+    heights ``band_m`` above the foot (the fit's band; default: at ``height_m`` only). The renderer's tube
+    is a 12-gon (7 for young stocks) with its vertices at r: its girth / pi is 1.1 % (3.2 %) less."""
+    line, radii = stock.parts[0]
+    z = line[:, 2] - stock.base[2]  # the trunk rises monotonically from its foot (below the soil) to its head
+
+    def at(h: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        xyz = np.column_stack([np.interp(h, z, line[:, i]) for i in range(3)])
+        return xyz, np.interp(h, z, radii)
+
+    axis, _ = at(np.array([height_m]))
+    hs = np.linspace(*band_m, 21) if band_m is not None else np.array([height_m])
+    return axis[0], float(2 * at(hs)[1].mean())
+
+
+def trunk_errors(pred: list[dict[str, Any]], stocks: list[TruthStock], matched: dict[int, int]) -> dict[str, Any]:
+    """Trunk diameter and axis errors of matched stocks with a trunk fit (``stocks.json``'s ``trunk``):
+    absolute diameter errors, and the fitted axis point against the truth axis at the same height."""
+    by_id = {s.id: s for s in stocks}
+    d_err, a_err, a_xy = [], [], []
+    for i, t in matched.items():
+        fit = pred[i].get("trunk")
+        if not fit:
+            continue
+        axis, diameter = truth_trunk(by_id[t], fit["height_m"], tuple(fit["band_m"]))
+        d_err.append(abs(float(fit["diameter_m"]) - diameter))
+        off = np.asarray(fit["axis_point"], float) - axis
+        a_err.append(float(np.linalg.norm(off)))
+        a_xy.append(float(np.linalg.norm(off[:2])))
+    if not d_err:
+        return {"trunks_fitted": 0}
+    return {
+        "trunks_fitted": len(d_err),
+        "trunks_matched": len(matched),
+        "diameter_abs_err_median_m": round(float(np.median(d_err)), 4),
+        "diameter_abs_err_p95_m": round(float(np.percentile(d_err, 95)), 4),
+        "diameter_abs_err_max_m": round(float(np.max(d_err)), 4),
+        "axis_err_median_m": round(float(np.median(a_err)), 4),
+        "axis_err_p95_m": round(float(np.percentile(a_err, 95)), 4),
+        "axis_err_horizontal_median_m": round(float(np.median(a_xy)), 4),
+    }
 
 
 def camera_errors(cameras: dict[str, Any], truth: dict[str, Any]) -> dict[str, float]:

@@ -363,6 +363,9 @@ class StockProperties(Model):
     observed_z: float | None = Field(default=None, description="Registered position, height.")
     ndvi: float | None = Field(default=None, description="NDVI of the stock in that acquisition.")
     ndre: float | None = Field(default=None, description="NDRE of the stock in that acquisition.")
+    diameter_m: float | None = Field(
+        default=None, description="Trunk diameter in that acquisition, metres (cylinder fit; null when none fits)."
+    )
     residual_m: float | None = Field(default=None, description="Registration residual, metres.")
     inlier_rmse: float | None = Field(default=None, description="ICP inlier RMSE, metres.")
     fitness: float | None = Field(default=None, description="ICP fitness (inlier fraction).")
@@ -405,6 +408,7 @@ class StockObservation(Model):
     residual_m: float | None = Field(default=None, description="Registration residual, metres.")
     ndvi: float | None = Field(default=None, description="NDVI.")
     ndre: float | None = Field(default=None, description="NDRE.")
+    diameter_m: float | None = Field(default=None, description="Trunk diameter, metres (null when no fit).")
     reflectance: dict[str, Any] | None = Field(default=None, description="Per-band reflectance statistics.")
 
     @classmethod

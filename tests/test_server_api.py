@@ -408,6 +408,7 @@ def test_stocks_paged_one_and_history(client: TestClient, env: Env) -> None:
     assert obs["status"] == "matched" and obs["acquisition_role"] == "target" and obs["ndvi"] == 0.58
     assert obs["transform"][0] == [1.0, 0.0, 0.0, 0.02] and len(obs["transform"]) == 4
     assert obs["reflectance"]["NIR"] == 0.4
+    assert [o["diameter_m"] for o in h["observations"]] == [0.076, 0.079]  # the trunk over the dates
     gone = client.get(f"/api/v1/stocks/{f.missing_stock_id}/history", headers=OFFICE).json()
     assert [o["status"] for o in gone["observations"]] == ["matched", "missing"]
     assert_error(client.get("/api/v1/stocks/999/history", headers=OFFICE), 404)
@@ -460,6 +461,8 @@ def test_exports_geojson_and_csv(client: TestClient, env: Env) -> None:
     rows = list(csv.DictReader(io.StringIO(c.text)))
     assert len(rows) == 13 and rows[0]["stock_id"] == str(f.stock_ids[0]) and rows[-1]["stock_id"] == ""
     assert float(rows[0]["lat"]) == pytest.approx(46.772, abs=0.01) and rows[0]["ndvi"] == "0.55"
+    assert rows[0]["diameter_m"] == "0.073" and rows[-1]["diameter_m"] == "0.024"  # the target's trunk fits
+    assert g.json()["features"][0]["properties"]["diameter_m"] == 0.073  # the latest observation's: the target's
 
     caps = client.get(f"/api/v1/exports/captures.csv?acquisition_id={f.reference_id}", headers=OFFICE)
     cap_rows = list(csv.DictReader(io.StringIO(caps.text)))

@@ -68,6 +68,8 @@ class StockRecord:
     extent_along_m: float
     flags: list[str] = field(default_factory=list)
     fragments: list[int] = field(default_factory=list)
+    diameter_m: float | None = None  # of the trunk's cylinder (``processing.trunk``); None where none fits
+    trunk: dict[str, Any] | None = None  # that fit: axis_point (the axis at height_m above the foot), rms_m...
 
 
 # -- geometry helpers -------------------------------------------------------------------------------------
@@ -255,6 +257,9 @@ def make_stocks(points: np.ndarray, *, voxel_m: float = 0.02, eps_m: float = 0.3
         logger.warning("stocks: no cluster of %d voxels or more", MIN_CLUSTER_VOXELS)
         row0 = {"origin_local": origin.tolist(), "direction": d.tolist(), "ground_line": None, "clusters_of_other_rows": other_rows}
         return [], [], row0, vox, np.zeros(len(vox), np.int64)
+    member_of = np.full(len(vox), -1)
+    for k, c in enumerate(clusters):
+        member_of[c.members] = k
     zmins = np.array([np.percentile(vox[c.members, 2], 1) for c in clusters])
     spos = np.array([np.median(s[c.members]) for c in clusters])
     big = np.array([len(c.members) for c in clusters]) >= np.median([len(c.members) for c in clusters]) * 0.5 if clusters else np.zeros(0, bool)
@@ -278,6 +283,7 @@ def make_stocks(points: np.ndarray, *, voxel_m: float = 0.02, eps_m: float = 0.3
             axis=principal_axis(P).tolist(), points=npts, voxels=len(P), along_m=float(np.median(ss)),
             extent_along_m=float(np.percentile(ss, 99) - np.percentile(ss, 1)), flags=list(c.flags),
         )
+        _add_trunk(rec, points[member_of[inverse] == k], origin if track is not None else None, d)
         if is_frag[k]:
             rec.flags.append("fragment")
             rec.id = -(len(frags) + 1)
@@ -294,6 +300,21 @@ def make_stocks(points: np.ndarray, *, voxel_m: float = 0.02, eps_m: float = 0.3
     row = {"origin_local": origin.tolist(), "direction": d.tolist(), "ground_line": {"z0": a, "slope": b},
            "clusters_of_other_rows": other_rows}
     return stocks, frags, row, vox, ids
+
+
+def _add_trunk(rec: StockRecord, points: np.ndarray, track_origin: np.ndarray | None, along: np.ndarray) -> None:
+    """The stock's trunk cylinder from its dense points; the lane is where the camera track (which passes
+    through ``track_origin``, along ``along``) is, when known."""
+    from processing.trunk import fit_trunk
+
+    across = np.array([-along[1], along[0], 0.0])
+    side = 0.0
+    if track_origin is not None and len(points):
+        side = float(np.median((points[:, :2] - track_origin[:2]) @ across[:2]))
+    fit = fit_trunk(points, rec.base[2], rec.height_m, towards=-np.sign(side) * across if side else None)
+    if fit is not None:
+        rec.diameter_m = round(fit.diameter_m, 4)
+        rec.trunk = asdict(fit)
 
 
 def _flag_wide(stocks: list[StockRecord]) -> None:
@@ -336,6 +357,8 @@ def run(ctx: StageContext) -> Path:
         e = asdict(r)
         e["centroid_local"], e["base_local"] = e["centroid"], e["base"]
         e["centroid"], e["base"] = world(r.centroid), world(r.base)
+        if r.trunk is not None:
+            e["trunk"] = {**r.trunk, "axis_point_local": r.trunk["axis_point"], "axis_point": world(r.trunk["axis_point"])}
         return e
 
     doc = {

@@ -1,0 +1,115 @@
+"""The trunk cylinder (processing.trunk), its truth counterpart (recon_eval.truth_trunk) and the logbook column."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import sqlite_utils
+
+from logbook import MIGRATIONS, migrate
+from processing.recon_eval import TruthStock, truth_trunk
+from processing.stages.stocks import make_stocks
+from processing.trunk import fit_cylinder, fit_trunk
+
+LANE = np.array([0.0, 1.0, 0.0])  # the camera looks from +y
+
+
+def arc(rng: np.random.Generator, r: float, deg: float, *, n: int = 500, noise: float = 0.002,
+        tilt: tuple[float, float] = (0.0, 0.0), outliers: float = 0.0, centre: tuple[float, float] = (0.3, -0.1)) -> np.ndarray:
+    """Points on the part of a cylinder (axis through ``centre`` at z = 0.15) facing +y, over ``deg`` degrees."""
+    a = np.radians(rng.uniform(-deg / 2, deg / 2, n)) + np.pi / 2
+    z = rng.uniform(0.05, 0.25, n)
+    c = np.asarray(centre) + np.outer(z - 0.15, tilt)
+    P = np.column_stack([c[:, 0] + r * np.cos(a), c[:, 1] + r * np.sin(a), z])
+    P[:, :2] += rng.normal(0.0, noise, (n, 2))
+    m = int(outliers * n)
+    P[:m, :2] += rng.uniform(-0.06, 0.06, (m, 2))  # leaves, grass, a neighbour's arm
+    return P
+
+
+@pytest.mark.parametrize("r", [0.012, 0.03, 0.05])
+def test_full_and_partial_arcs_give_diameter_and_axis(r: float) -> None:
+    rng = np.random.default_rng(int(r * 1000))
+    for deg in (360.0, 160.0, 110.0):
+        fit = fit_cylinder(arc(rng, r, deg), LANE)
+        assert fit is not None, deg
+        assert abs(2 * fit.radius - 2 * r) < 0.003, (deg, fit.radius)
+        assert np.linalg.norm(fit.axis_at(0.15)[:2] - [0.3, -0.1]) < 0.004, deg
+
+
+def test_tilted_axis_is_followed() -> None:
+    fit = fit_cylinder(arc(np.random.default_rng(3), 0.04, 150.0, tilt=(0.15, -0.05)), LANE)
+    assert fit is not None
+    assert fit.tilt == pytest.approx([0.15, -0.05], abs=0.03)
+    assert np.linalg.norm(fit.axis_at(0.25)[:2] - [0.315, -0.105]) < 0.004
+
+
+def test_outliers_do_not_move_the_fit() -> None:
+    rng = np.random.default_rng(4)
+    fit = fit_cylinder(arc(rng, 0.04, 140.0, noise=0.0015, outliers=0.15), LANE)
+    assert fit is not None
+    assert abs(fit.radius - 0.04) < 0.002 and fit.inliers < 500 * 0.95
+    plain = np.linalg.norm(arc(rng, 0.04, 140.0, outliers=0.15)[:, :2].mean(axis=0) - [0.3, -0.1])
+    assert np.linalg.norm(fit.axis_at(0.15)[:2] - [0.3, -0.1]) < 0.004 < plain  # a centroid sits on the front
+
+
+def test_no_cylinder_from_a_flat_arc_or_too_few_points() -> None:
+    rng = np.random.default_rng(5)
+    assert fit_cylinder(arc(rng, 0.05, 160.0, n=20), LANE) is None
+    flat = rng.uniform(-0.05, 0.05, (300, 3))
+    flat[:, 1] = rng.normal(0.0, 0.0005, 300)  # a board, not a trunk
+    flat[:, 2] += 0.15
+    assert fit_cylinder(flat, LANE) is None  # never a trunk's radius
+
+
+def test_trunk_band_and_truth_measure_the_same_place() -> None:
+    rng = np.random.default_rng(6)
+    foot = 0.02
+    line = np.array([[0.3, -0.1, foot - 0.05], [0.32, -0.1, foot + 0.6]])  # leaning along x, 2 cm over 65 cm
+    radii = np.array([0.045, 0.035])
+    truth = TruthStock(1, "normal", "1", np.array([0.3, -0.1, foot]), [(line, radii)])
+    # points on that truth trunk's front, from the soil to its head
+    z = rng.uniform(foot, foot + 0.6, 4000)
+    a = np.radians(rng.uniform(-75, 75, len(z))) + np.pi / 2
+    f = (z - line[0, 2]) / (line[1, 2] - line[0, 2])
+    c = line[0, :2] + np.outer(f, line[1, :2] - line[0, :2])
+    r = radii[0] + f * (radii[1] - radii[0])
+    P = np.column_stack([c[:, 0] + r * np.cos(a), c[:, 1] + r * np.sin(a), z])
+    P[:, :2] += rng.normal(0.0, 0.0015, (len(z), 2))
+    fit = fit_trunk(P, foot, 0.6, towards=LANE)
+    assert fit is not None and fit.band_m == [0.08, 0.3]
+    axis, diameter = truth_trunk(truth, fit.height_m, (fit.band_m[0], fit.band_m[1]))
+    assert axis[2] == pytest.approx(foot + fit.height_m)
+    assert abs(fit.diameter_m - diameter) < 0.002
+    assert np.linalg.norm(np.asarray(fit.axis_point) - axis) < 0.003
+
+
+def test_stocks_carry_trunk_axis_and_diameter() -> None:
+    rng = np.random.default_rng(7)
+    pts = []
+    for x, r in ((0.0, 0.03), (1.0, 0.045), (2.0, 0.02)):
+        z = rng.uniform(0.0, 0.6, 3000)
+        a = np.radians(rng.uniform(-80, 80, len(z))) - np.pi / 2  # seen from -y: the camera track
+        pts.append(np.column_stack([x + r * np.cos(a), 1.0 + r * np.sin(a), z]))
+    track = np.column_stack([np.linspace(-1.0, 3.0, 10), np.zeros(10), np.full(10, 0.8)])
+    stocks, *_ = make_stocks(np.concatenate(pts), track=track)
+    assert [s.diameter_m for s in stocks] == pytest.approx([0.06, 0.09, 0.04], abs=0.002)
+    for s in stocks:
+        assert s.trunk is not None and s.trunk["axis_point"][1] == pytest.approx(1.0, abs=0.002)
+        assert s.centroid[1] < 0.99  # the centroid of the seen front leans towards the lane
+
+
+def test_migration_adds_the_diameter_column_to_an_old_logbook() -> None:
+    db = sqlite_utils.Database(memory=True)
+    names = [name for name, _ in MIGRATIONS]
+    assert names[-1] == "0004_trunk_diameter"
+    db.table("_migrations").create({"id": int, "name": str, "applied_at": str}, pk="id")
+    for name, fn in MIGRATIONS[:-1]:  # a logbook written before this migration
+        fn(db)
+        db.table("_migrations").insert({"name": name, "applied_at": "2026-06-01T00:00:00+00:00"})
+    db.table("stock_observations").insert({"acquisition_id": 1, "stock_id": 1, "status": "matched"})
+    assert "diameter_m" not in db.table("stock_observations").columns_dict
+    assert migrate(db) == ["0004_trunk_diameter"]
+    assert db.table("stock_observations").columns_dict["diameter_m"] is float
+    assert [r["diameter_m"] for r in db.table("stock_observations").rows] == [None]  # old rows: unknown
+    assert migrate(db) == []
