@@ -413,6 +413,48 @@ def judge(out: Path, uuids: dict[str, str], scenarios: dict[str, Any], placed: l
         "residual_horizontal_median_m": round(float(np.nanmedian(flat)), 4),
         "residuals_m": {int(k): round(float(np.linalg.norm(v)), 4) for k, v in sorted(offsets.items())},
         "offsets_m": {int(k): [round(float(x), 4) for x in v] for k, v in sorted(offsets.items())},
+        "trunks": _trunks(out, uuids, {k: v[0] for k, v in truth.items()}, tied, placed, offsets),
+    }
+
+
+def _trunks(out: Path, uuids: dict[str, str], stocks: dict[str, list], tied: dict[str, dict[int, int]],
+            placed: list[dict[str, Any]], judged: dict[int, Any]) -> dict[str, Any]:
+    """The trunk cylinders (``processing.trunk``) against the truth: diameter errors of every stock of both
+    passes tied to a truth stock, and the axis as a position: each judged target stock's fitted axis point
+    registered onto the map (by its transform) against the truth axis at the same height above the foot."""
+    from processing import recon_eval as ev
+    from processing.publish import registered_position
+
+    d_err, axis_res = [], {}
+    fits: dict[str, dict[int, dict[str, Any]]] = {}
+    for kind in ("reference", "target"):
+        doc = json.loads((out / "work" / uuids[kind] / "stocks" / "stocks.json").read_text())
+        fits[kind] = {int(s["id"]): s["trunk"] for s in doc["stocks"] if s.get("trunk")}
+        by_id = {s.id: s for s in stocks[kind]}
+        for sid, t_id in tied[kind].items():
+            if sid in fits[kind]:
+                f = fits[kind][sid]
+                d_err.append(abs(f["diameter_m"] - ev.truth_trunk(by_id[t_id], f["height_m"], tuple(f["band_m"]))[1]))
+    by_id = {s.id: s for s in stocks["target"]}
+    for o in placed:
+        t_id = tied["target"].get(o["target_index"])
+        f = fits["target"].get(o["target_index"])
+        if t_id not in judged or f is None or not o.get("transform"):
+            continue
+        transform = json.loads(o["transform"]) if isinstance(o["transform"], str) else o["transform"]
+        xyz = registered_position({"centroid": f["axis_point"], "transform": transform})
+        axis_res[t_id] = np.asarray(xyz) - ev.truth_trunk(by_id[t_id], f["height_m"])[0]
+    off = np.array(list(axis_res.values())) if axis_res else np.full((1, 3), np.nan)
+    d = np.array(d_err) if d_err else np.array([np.nan])
+    return {
+        "fitted": {k: len(v) for k, v in fits.items()},
+        "diameters_judged": len(d_err),
+        "diameter_abs_err_median_m": round(float(np.nanmedian(d)), 4),
+        "diameter_abs_err_p95_m": round(float(np.nanpercentile(d, 95)), 4),
+        "axis_residuals_judged": len(axis_res),
+        "axis_residual_median_m": round(float(np.nanmedian(np.linalg.norm(off, axis=1))), 4),
+        "axis_residual_p95_m": round(float(np.nanpercentile(np.linalg.norm(off, axis=1), 95)), 4),
+        "axis_residual_horizontal_median_m": round(float(np.nanmedian(np.linalg.norm(off[:, :2], axis=1))), 4),
     }
 
 
