@@ -437,13 +437,13 @@ def _trunks(out: Path, uuids: dict[str, str], stocks: dict[str, list], tied: dic
                 d_err.append(abs(f["diameter_m"] - ev.truth_trunk(by_id[t_id], f["height_m"], tuple(f["band_m"]))[1]))
     by_id = {s.id: s for s in stocks["target"]}
     for o in placed:
-        t_id = tied["target"].get(o["target_index"])
-        f = fits["target"].get(o["target_index"])
-        if t_id not in judged or f is None or not o.get("transform"):
+        tid = tied["target"].get(o["target_index"])
+        fit = fits["target"].get(o["target_index"])
+        if tid is None or tid not in judged or fit is None or not o.get("transform"):
             continue
         transform = json.loads(o["transform"]) if isinstance(o["transform"], str) else o["transform"]
-        xyz = registered_position({"centroid": f["axis_point"], "transform": transform})
-        axis_res[t_id] = np.asarray(xyz) - ev.truth_trunk(by_id[t_id], f["height_m"])[0]
+        xyz = registered_position({"centroid": fit["axis_point"], "transform": transform})
+        axis_res[tid] = np.asarray(xyz) - ev.truth_trunk(by_id[tid], fit["height_m"])[0]
     off = np.array(list(axis_res.values())) if axis_res else np.full((1, 3), np.nan)
     d = np.array(d_err) if d_err else np.array([np.nan])
     return {
