@@ -24,6 +24,8 @@ MIN_POINTS = 30
 MIN_ARC_DEG = 60.0  # a flatter arc gives no radius
 RADIUS_RANGE_M = (0.003, 0.15)
 NOISE_M = 0.003  # the loss's scale: points closer than this to the surface count fully
+MAX_TILT = 0.5  # horizontal offset of the axis per metre of height (27 degrees)
+TRIM_SIGMA = 3.0  # points farther off the first fit's surface than this many robust sigmas are dropped
 
 
 @dataclass
@@ -98,8 +100,8 @@ def fit_cylinder(points: np.ndarray, towards: np.ndarray | None = None, *, noise
         starts.append(np.r_[np.median(P[:, :2], axis=0) - v * r0, 0.0, 0.0, r0])
     if not starts:
         return None
-    lo = [-np.inf, -np.inf, -0.5, -0.5, RADIUS_RANGE_M[0]]
-    hi = [np.inf, np.inf, 0.5, 0.5, RADIUS_RANGE_M[1]]
+    lo = [-np.inf, -np.inf, -MAX_TILT, -MAX_TILT, RADIUS_RANGE_M[0]]
+    hi = [np.inf, np.inf, MAX_TILT, MAX_TILT, RADIUS_RANGE_M[1]]
     best = None
     for x0 in starts:
         x0[4] = np.clip(x0[4], RADIUS_RANGE_M[0] * 1.01, RADIUS_RANGE_M[1] * 0.99)
@@ -109,7 +111,7 @@ def fit_cylinder(points: np.ndarray, towards: np.ndarray | None = None, *, noise
     assert best is not None
     r = _residuals(best.x, P, z_mid)
     sigma = max(1.4826 * float(np.median(np.abs(r - np.median(r)))), noise_m / 3)
-    keep = np.abs(r) < 3 * sigma
+    keep = np.abs(r) < TRIM_SIGMA * sigma
     if keep.sum() < MIN_POINTS:
         return None
     sol = least_squares(_residuals, best.x, bounds=(lo, hi), loss="huber", f_scale=sigma, args=(P[keep], z_mid))
