@@ -159,9 +159,13 @@ def test_office_page_rows_jobs_map_history(browser, env: Env, tmp_path: Path) ->
         assert "#0" in driver.find_element(By.ID, "stock-title").text
         history = [r.text for r in driver.find_elements(By.CSS_SELECTOR, "#history-body tr")]
         assert "reference" in history[0] and "0.620" in history[0] and "target" in history[1]
+        assert "7.0 cm" in history[0] and "7.3 cm" in history[1]  # the trunk diameter on each date
+        assert driver.find_element(By.ID, "diameter-figure").is_displayed()
         assert "No crops of this stock." in driver.find_element(By.ID, "crops").text
         Select(driver.find_element(By.ID, "colour-by")).select_by_value("ndvi")
         assert "NDVI" in driver.find_element(By.ID, "legend").text
+        Select(driver.find_element(By.ID, "colour-by")).select_by_value("diameter")
+        assert "diameter 7.3 cm" in driver.find_element(By.ID, "legend").text  # the latest: the target's
         assert driver.find_element(By.ID, "block-map").size["height"] >= 200
         save(driver, tmp_path, "office_page.png")
 

@@ -277,6 +277,7 @@
       body.append(VM.el("tr", {},
         VM.el("td", {}, VM.when(o.observed_at)), VM.el("td", {}, o.acquisition_role || ""),
         VM.el("td", {}, o.status || ""), VM.el("td", {}, fmt(o.ndvi, 3)), VM.el("td", {}, fmt(o.ndre, 3)),
+        VM.el("td", {}, diameterOf(o) === null ? "–" : fmt(diameterOf(o) * 100, 1) + " cm"),
         VM.el("td", {}, o.residual_m === null ? "–" : fmt(o.residual_m * 100, 1) + " cm"),
         VM.el("td", {}, o.inlier_rmse === null ? "–" : fmt(o.inlier_rmse * 1000, 1) + " mm"),
         VM.el("td", {}, o.inliers === null ? "–" : o.inliers)));
