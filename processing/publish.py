@@ -42,7 +42,7 @@ def write_rows(book: Logbook, plan: Plan, ctx: StageContext) -> Path:
     reflectance = _load(reflect_path) if reflect_path.is_file() else {}
     crs = read_geo(ctx.acq_dir / "geo.txt").crs
     diameters = trunk_diameters(ctx.stage_dir("stocks") / "stocks.json")
-    book.submit(lambda conn: _write(conn, plan, result, reflectance, diameters, crs)).result()
+    book.submit(lambda conn: _write(conn, plan, result, reflectance, crs, diameters)).result()
     reader = book.reader()
     try:
         out = write_files(reader.conn, plan, ctx)
@@ -81,8 +81,8 @@ def trunk_diameters(stocks_json: Path) -> dict[int, float]:
     return {int(s["id"]): float(s["diameter_m"]) for s in stocks if s.get("diameter_m") is not None}
 
 
-def _write(conn: sqlite3.Connection, plan: Plan, result: Mapping[str, Any], reflectance: dict,
-           diameters: dict[int, float], crs: Any) -> None:  # fmt: skip
+def _write(conn: sqlite3.Connection, plan: Plan, result: Mapping[str, Any], reflectance: dict, crs: Any,
+           diameters: Mapping[int, float] | None = None) -> None:  # fmt: skip
     now = utc_iso()
     acq = plan.acquisition_id
     had = map_ids(conn, acq)  # before its observations are replaced
@@ -113,7 +113,7 @@ def _write(conn: sqlite3.Connection, plan: Plan, result: Mapping[str, Any], refl
             (acq, ids.get(t["id"]), t["id"], _status(t), *pos, json.dumps(t.get("transform")), t.get("fitness"),
              t.get("inlier_rmse"), t.get("inliers"), t.get("residual_m"), refl.get("ndvi"), refl.get("ndre"),
              json.dumps({k: v for k, v in refl.items() if k not in ("ndvi", "ndre")}) if refl else None,
-             diameters.get(int(t["id"]))),
+             (diameters or {}).get(int(t["id"]))),
         )
     if plan.role != "reference" and plan.reference_acquisition_id is not None:
         seen = {ids.get(t["id"]) for t in targets}

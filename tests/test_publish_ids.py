@@ -82,3 +82,19 @@ def test_identities_go_on_through_a_promotion(tmp_path: Path) -> None:
         assert conn.execute("SELECT count(*) FROM stocks").fetchone()[0] == n_stocks
         x = conn.execute("SELECT x FROM stocks WHERE id=?", (ref[2],)).fetchone()[0]
         assert abs(x - (X0 + 2.0 + 0.02)) < 1e-6  # its position is now the promoted map's
+
+
+def test_trunk_diameters_go_with_their_observations(tmp_path: Path) -> None:
+    stocks_json = tmp_path / "stocks.json"
+    stocks_json.write_text('{"stocks": [{"id": 1, "diameter_m": 0.081}, {"id": 2, "diameter_m": null}, {"id": 3}]}')
+    diameters = publish.trunk_diameters(stocks_json)
+    assert diameters == {1: 0.081}  # stocks without a cylinder fit have none
+    assert publish.trunk_diameters(tmp_path / "absent.json") == {}
+    with Logbook(tmp_path / "logbook.sqlite") as book:
+        conn = book.reader().conn
+        conn.execute("INSERT INTO acquisitions (id, uuid, row, role, state, started_at) VALUES (1,'u1','4','reference','closed','2026-05-01T10:00:00Z')")
+        conn.commit()
+        book.submit(lambda c: publish._write(c, _plan(1, "reference", None), {"target": [_stock(i, float(i), i) for i in (1, 2, 3)]},
+                                             {}, CRS, diameters)).result()  # fmt: skip
+        got = dict(conn.execute("SELECT target_index, diameter_m FROM stock_observations WHERE acquisition_id=1").fetchall())
+    assert got == {1: 0.081, 2: None, 3: None}
