@@ -98,6 +98,14 @@ def test_two_passes_keep_identities_and_publish(tmp_path: Path, passes: Path) ->
     assert {"id", "status", "residual_m", "ndvi", "date"} <= set(geo["features"][0]["properties"])
     assert any(f["properties"]["ndvi"] is not None for f in geo["features"])
     assert (publish / "stocks.csv").read_text().count("\n") == len(geo["features"]) + 1
+    # each stock's trunk diameter (its cylinder fit in the stocks stage) goes with its observation
+    tgt_stocks = json.loads((config.settings.work_dir / uuid / "stocks" / "stocks.json").read_text())["stocks"]
+    fitted = {s["id"]: s["diameter_m"] for s in tgt_stocks if s.get("diameter_m") is not None}
+    assert fitted and all(0.01 < d < 0.2 for d in fitted.values())
+    logged = dict(sqlite3.connect(config.logbook).execute(
+        "SELECT target_index, diameter_m FROM stock_observations WHERE acquisition_id=2 AND target_index IS NOT NULL"))
+    assert {k: v for k, v in logged.items() if v is not None} == fitted
+    assert "diameter_m" in geo["features"][0]["properties"] and "diameter_m" in (publish / "stocks.csv").read_text()
     for name in ("report.html", "track.png", "stocks.png", "ndvi.png"):
         assert (publish / name).stat().st_size > 1000, name
     timings = sqlite3.connect(config.logbook).execute(
