@@ -11,6 +11,8 @@ At the end: where to look (URL, token, report) and how far the result is from th
 independently of the registration (target stocks are tied to truth stocks through the target's own camera
 poses fitted to the true ones, never through the match being judged). A residual is a matched target
 stock's registered centroid against the centroid of its truth surface seen in >= 2 of the pass's images.
+``trunks`` in the summary: the trunk cylinders' diameters against the truth's (both passes), and their axes
+as positions (registered onto the map) against the truth axis at the same height above the foot.
 """
 
 from __future__ import annotations

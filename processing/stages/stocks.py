@@ -17,7 +17,10 @@
 5. Stocks are ordered along the row axis (the camera track's direction) and numbered from 1.
 
 Descriptors per stock: centroid (of its side view: ``side_centroid``), base point (foot of the trunk),
-height above the base, principal axis, dense point count, extent along the row, flags.
+height above the base, principal axis, dense point count, extent along the row, flags, and the trunk's
+cylinder fitted to its dense points (``processing.trunk``): ``diameter_m`` and ``trunk`` (its axis point at
+a fixed height above the foot, the band of heights fitted, RMS, arc), or none where no cylinder fits. The
+registration and the map still place a stock by its centroid; the axis is reported beside it.
 
 Output ``work_dir/stocks/``: ``stocks.ply`` (voxel points in the geo CRS, double, ``stock_id`` per point)
 and ``stocks.json`` (written last).
