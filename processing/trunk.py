@@ -5,7 +5,8 @@ less where leaves or the neighbour hide it). A centroid of those points sits on 
 radius towards the lane from the axis; the axis is what the trunk's position is, on any date and from
 either side. The fit is geometric (distance of each point to the cylinder's surface), robust (soft-L1
 loss, then the points farther than 3 sigma off dropped and the fit done again), with a slightly tilted
-axis (trunks lean): the centre line ``c + t * (z - z_mid)`` in the horizontal plane, radius ``r``.
+axis (trunks lean): the centre line ``c + t * (z - z_mid)`` in the horizontal plane, radius ``r``. A fit
+over less than ``MIN_ARC_DEG`` of the round, or with an RMS over ``MAX_RMS_M``, gives no trunk (no diameter).
 
 The trunk is taken in a band of heights above its foot (``BAND_M``, shortened for young stocks), its
 position is the axis at the middle of the band: ``TrunkFit.height_m`` above the foot says where, so the
@@ -21,7 +22,8 @@ import numpy as np
 BAND_M = (0.08, 0.30)  # heights above the foot taken as trunk: above the soil and grass, below the head
 BAND_SHARE = 0.7  # a short trunk: at most this share of the stock's height (the head and arms above)
 MIN_POINTS = 30
-MIN_ARC_DEG = 60.0  # a flatter arc gives no radius
+MIN_ARC_DEG = 120.0  # a flatter arc gives no trustworthy radius (the front half seen is about 180)
+MAX_RMS_M = 0.006  # points this far off the surface on average: not one clean trunk (leaves, a neighbour)
 RADIUS_RANGE_M = (0.003, 0.15)
 NOISE_M = 0.003  # the loss's scale: points closer than this to the surface count fully
 MAX_TILT = 0.5  # horizontal offset of the axis per metre of height (27 degrees)
@@ -118,12 +120,13 @@ def fit_cylinder(points: np.ndarray, towards: np.ndarray | None = None, *, noise
     fit = sol.x
     arc = _arc_deg(P[keep], fit, z_mid)
     radius = float(fit[4])
-    if arc < MIN_ARC_DEG or not RADIUS_RANGE_M[0] * 1.01 < radius < RADIUS_RANGE_M[1] * 0.99:
+    rk = _residuals(fit, P[keep], z_mid)
+    rms = float(np.sqrt(np.mean(rk**2)))
+    if arc < MIN_ARC_DEG or rms > MAX_RMS_M or not RADIUS_RANGE_M[0] * 1.01 < radius < RADIUS_RANGE_M[1] * 0.99:
         return None
     if towards is not None and (P[keep, :2].mean(axis=0) - fit[:2]) @ _unit2(towards) < -0.5 * radius:
         return None  # the axis in front of the surface the camera saw
-    rk = _residuals(fit, P[keep], z_mid)
-    return CylinderFit(fit[:2].copy(), fit[2:4].copy(), z_mid, radius, float(np.sqrt(np.mean(rk**2))), int(keep.sum()), arc)
+    return CylinderFit(fit[:2].copy(), fit[2:4].copy(), z_mid, radius, rms, int(keep.sum()), arc)
 
 
 def trunk_band(height_m: float) -> tuple[float, float]:

@@ -30,7 +30,7 @@ def arc(rng: np.random.Generator, r: float, deg: float, *, n: int = 500, noise: 
 @pytest.mark.parametrize("r", [0.012, 0.03, 0.05])
 def test_full_and_partial_arcs_give_diameter_and_axis(r: float) -> None:
     rng = np.random.default_rng(int(r * 1000))
-    for deg in (360.0, 160.0, 110.0):
+    for deg in (360.0, 160.0, 130.0):
         fit = fit_cylinder(arc(rng, r, deg), LANE)
         assert fit is not None, deg
         assert abs(2 * fit.radius - 2 * r) < 0.003, (deg, fit.radius)
@@ -56,6 +56,8 @@ def test_outliers_do_not_move_the_fit() -> None:
 def test_no_cylinder_from_a_flat_arc_or_too_few_points() -> None:
     rng = np.random.default_rng(5)
     assert fit_cylinder(arc(rng, 0.05, 160.0, n=20), LANE) is None
+    assert fit_cylinder(arc(rng, 0.05, 80.0), LANE) is None  # too little of the round to tell its radius
+    assert fit_cylinder(arc(rng, 0.05, 160.0, noise=0.012), LANE) is None  # not a clean trunk
     flat = rng.uniform(-0.05, 0.05, (300, 3))
     flat[:, 1] = rng.normal(0.0, 0.0005, 300)  # a board, not a trunk
     flat[:, 2] += 0.15
