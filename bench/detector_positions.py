@@ -70,7 +70,7 @@ def rerun(demo: Path, model: Path, scratch: Path) -> dict[str, Any]:
             (work / kept).symlink_to((src / kept).resolve())
         run_pipeline(StageContext(acq_dir=work / "ingest", work_dir=work, settings=settings), stages=STAGES_RUN)
     result = json.loads((scratch / "work" / uuids["target"] / "register" / "result.json").read_text())
-    placed = [{"target_index": int(t["id"]), "status": t["status"], "ordinal": t["match"],
+    placed = [{"target_index": int(t["id"]), "status": t["status"], "ordinal": t["match"], "transform": t.get("transform"),
                "xyz": registered_position(t) if t.get("transform") is not None else None}
               for t in result["target"]]  # fmt: skip
     scenarios = {k: Scenario.load(demo / "sim" / f"scenario-{k}.json") for k in uuids}
