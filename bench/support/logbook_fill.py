@@ -422,11 +422,8 @@ def _fill(
                     "residual_m": 0.01 + 0.001 * i if seen and acq_id == tgt_id else (0.0 if seen else None),
                     "ndvi": round(base_ndvi + 0.01 * (i % 5), 3) if seen else None,
                     "ndre": round(base_ndvi / 2, 3) if seen else None,
-                    # trunks thicken between the dates
                     "diameter_m": round(0.07 + 0.002 * i + (0.003 if acq_id == tgt_id else 0.0), 4) if seen else None,
-                    "reflectance": json.dumps({"GRE": 0.08, "RED": 0.05, "REG": 0.2, "NIR": 0.4})
-                    if seen
-                    else None,
+                    "reflectance": json.dumps({"GRE": 0.08, "RED": 0.05, "REG": 0.2, "NIR": 0.4}) if seen else None,
                 }
             )
     x, y = along(0.5 + stocks * 1.0 + 0.5, 1.5)  # a young stock the reference did not have
