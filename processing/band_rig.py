@@ -7,19 +7,40 @@ known (the SfM's points or depth, matched as ``processing.band_align`` matches f
 the factory rig (half turn, no lever arm) and reporting its residual in band pixels. :func:`project` is
 what the reflectance stage reads each stock's points through.
 
+Per acquisition, :func:`estimate_row_rig` fits each band's pose to the row itself: in a few of its
+captures, the band's features matched to the RGB's (``band_align.refine``) whose RGB feature is one of the
+SfM's observed points (within :data:`LIFT_PX`), pooled over the captures.
+
 File ``bands_rig.json``: ``{band: {"R": 3x3, "t": [x, y, z], "residual_px": median, "matches": n}}``.
 """
 
 from __future__ import annotations
 
 import json
+import logging
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from processing.sequoia_camera import SensorModel
+from processing.sequoia_camera import Perspective, SensorModel
+
+logger = logging.getLogger(__name__)
+LIFT_PX = 1.5  # a matched RGB feature takes the 3D point of an SfM observation this close to it
+MIN_ROW_MATCHES = 30
+MAX_ROW_RESIDUAL_PX = 3.0  # a pose reprojecting worse than this is not used (the band falls back)
+
+
+@dataclass
+class RowCapture:
+    """One capture of the row for the rig fit: the RGB's lens (the SfM's camera at the file's size) and
+    image (H, W, 3 RGB), the SfM points it observes (N, 3, its camera frame), each band's lens and pixels."""
+
+    rgb: SensorModel
+    image: np.ndarray
+    points: np.ndarray
+    bands: dict[str, tuple[SensorModel, np.ndarray]]
 
 
 @dataclass(frozen=True)
@@ -93,3 +114,56 @@ def read_rig(path: Path) -> dict[str, BandPose]:
     if not Path(path).is_file():
         return {}
     return {b: BandPose.from_json(d) for b, d in json.loads(Path(path).read_text()).items()}
+
+
+def sfm_sensor(K: np.ndarray, dist: np.ndarray, size: tuple[int, int]) -> SensorModel:
+    """The RGB as the SfM sees it (OpenCV K and distortion k1 k2 p1 p2 [k3]) as a sensor model."""
+    d = [float(v) for v in dist] + [0.0] * 5
+    lens = Perspective(float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]), (d[0], d[1], d[4]), (d[2], d[3]))
+    return SensorModel("RGB", (int(size[0]), int(size[1])), lens, 0.0, np.eye(3))
+
+
+def lift(rgb: SensorModel, rgb_px: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(indices into ``rgb_px``, their 3D points): matched RGB pixels that fall on an observed SfM point."""
+    from scipy.spatial import cKDTree
+
+    front = points[points[:, 2] > 0.05]
+    if not len(front) or not len(rgb_px):
+        return np.empty(0, int), np.empty((0, 3))
+    dist, j = cKDTree(rgb.project(front)).query(rgb_px, distance_upper_bound=LIFT_PX)
+    ok = np.flatnonzero(np.isfinite(dist))
+    return ok, front[j[ok]]
+
+
+def estimate_row_rig(captures: list[RowCapture], progress: Any = None) -> dict[str, BandPose]:
+    """Each band's rig pose fitted to all the captures' lifted matches; bands with too few matches or a
+    residual over :data:`MAX_ROW_RESIDUAL_PX` are left out (and logged)."""
+    from processing.band_align import RGB_CHANNEL, refine
+
+    pts: dict[str, list[np.ndarray]] = {}
+    uvs: dict[str, list[np.ndarray]] = {}
+    sensors: dict[str, SensorModel] = {}
+    for k, cap in enumerate(captures):
+        for band, (sensor, pixels) in cap.bands.items():
+            fit = refine(cap.rgb, cap.image[:, :, RGB_CHANNEL[band]].astype(np.float32), sensor, pixels)
+            if fit.pairs is not None:
+                idx, xyz = lift(cap.rgb, fit.pairs[0], cap.points)
+                pts.setdefault(band, []).append(xyz)
+                uvs.setdefault(band, []).append(fit.pairs[1][idx])
+            sensors[band] = sensor
+        if progress is not None:
+            progress((k + 1) / len(captures))
+    rig = {}
+    for band, sensor in sensors.items():
+        n = sum(len(x) for x in pts.get(band, []))
+        if n < MIN_ROW_MATCHES:
+            logger.warning("bands rig: %s has %d matches on SfM points (< %d): not fitted", band, n, MIN_ROW_MATCHES)
+            continue
+        pose = estimate_pose(sensor, np.concatenate(pts[band]), np.concatenate(uvs[band]))
+        if pose.residual_px is None or pose.residual_px > MAX_ROW_RESIDUAL_PX:
+            logger.warning("bands rig: %s residual %.2f px on %d matches (> %.1f): not used", band,
+                           pose.residual_px or float("nan"), n, MAX_ROW_RESIDUAL_PX)
+            continue
+        logger.info("bands rig: %s residual %.2f px on %d matches", band, pose.residual_px, n)
+        rig[band] = pose
+    return rig

@@ -15,8 +15,10 @@ Pass folder layout (a contract: other stages read it)
     One capture = five files sharing ``YYMMDD_HHMMSS`` (capture time, UTC, as the camera clock set from GNSS)
     and ``NNNN`` (capture sequence number, from 0000): ``_RGB.JPG`` (8-bit sRGB JPEG) and ``_GRE.TIF``,
     ``_RED.TIF``, ``_REG.TIF``, ``_NIR.TIF`` (16-bit grey TIFF). All five are rendered from one ray cast at
-    the same pose and size (default 1280x960: the real band cameras' size; the real RGB is 4608x3456 and
-    sits 1-2 cm apart -- here all five share the RGB camera of ``camera.json``). Each carries EXIF (capture
+    the same time and size (default 1280x960: the real band cameras' size; the real RGB is 4608x3456). The
+    RGB is seen through the camera of ``camera.json``; each band through the real Sequoia's own fisheye,
+    from its own lens position beside the RGB, stored turned half a turn, with the fisheye and rig XMP tags
+    the real camera writes (``sim.optics``; the true rig poses in ``truth.json`` ``band_rig``). Each carries EXIF (capture
     time, exposure, ISO, f-number, focal length), EXIF GPS (the GNSS fix at the capture time, as the
     daemon geotags) and XMP ``Camera:`` tags (see ``sim.metadata``), grouped by ``Camera:CaptureUUID``.
     Band pixel values follow Parrot SEQ-AN-01: ``p = B + L * (A * exposure_s * ISO + C) / fnumber^2`` with
@@ -49,7 +51,10 @@ Pass folder layout (a contract: other stages read it)
     this pass's date*), "row", "kind", "seed", "date", "start" (ISO UTC of t = 0), "camera": camera.json,
     "cameras": [{"name" (RGB file name), "seq", "time" (ISO UTC), "t_s" (seconds from start), "center"
     [x, y, z] absolute (world CRS), "R_world_to_cam" 3x3, "speed_mps", "readout_s"}], "visible": {name:
-    [stock ids with >= 1 pixel in ids/]}, "pixels": {name: {id: pixel count}}, "mutation": {"removed",
+    [stock ids with >= 1 pixel in ids/]}, "pixels": {name: {id: pixel count}}, "reflectance": {id: {"GRE",
+    "RED", "REG", "NIR", "ndvi"}} (per stock, the median over captures of its pixels' reflectance in bands seen
+    from the RGB's view: what the reflectance stage should find), "band_rig": {band: {"R", "t"}} (the bands'
+    true rig poses, ``X_band = R X_rgb + t``), "mutation": {"removed",
     "added"} (against the input world), "stocks_in_row": [ids], "gnss": {error model}, "drive": {...},
     "light": {...}, "canopy": {...}}``.
     Camera convention: OpenCV -- ``X_cam = R_world_to_cam @ (X_world - center)``, camera x right, y down,
@@ -93,6 +98,7 @@ import numpy as np
 
 from sim import lighting, nmea
 from sim.metadata import GpsFix, ImageMeta, encode_jpeg, encode_tiff, yaw_pitch_roll
+from sim.optics import BAND_SIZE, REAL_BANDS, band_lens, band_to_rgb, render_bands, xmp_fisheye
 from sim.pass_plan import DEFAULTS, KINDS, AcquireError, PassOptions, PassPlan, plan_pass
 from sim.render import BANDS, Pose, Renderer
 from sim.world import World, WorldError
@@ -100,7 +106,7 @@ from sim.world import World, WorldError
 logger = logging.getLogger(__name__)
 
 TRUTH_FORMAT = "vinemap-pass-truth/1"
-RIG_INDEX = {"GRE": 1, "RED": 2, "REG": 3, "NIR": 4}
+RIG_INDEX = {b: REAL_BANDS[b][3] for b in BANDS}  # GRE 0 .. NIR 3, as the real camera
 # SEQ-AN-01 sensor model per band: A (gain), B (black level), C
 SENSOR_MODEL = {"GRE": (5.8e6, 4096.0, 0.0), "RED": (6.3e6, 4096.0, 0.0), "REG": (7.4e6, 4096.0, 0.0),
                 "NIR": (6.9e6, 4096.0, 0.0)}
@@ -132,6 +138,8 @@ def render_pass(world: World | Path | str, row: str, kind: str, seed: int, out_d
     _write_text(out_dir / "gnss.nmea", "".join(nmea_log(plan)))
     renderer = make_renderer(plan)
     plan.intrinsics.ray_directions()  # fill the ray cache before threads share it
+    for b in BANDS:
+        band_lens(b, width, height).ray_directions()
     total = len(plan.times)
     logger.info("pass %s/%s row %s: %d captures at %dx%d, %d triangles", kind, plan.options.date, row, total,
                 width, height, renderer.mesh.n_triangles)
@@ -195,9 +203,9 @@ def render_capture(plan: PassPlan, renderer: Renderer, seq: int) -> dict[str, An
                                           plan.gnss.sigma()[2], 0.9)
     ypr = yaw_pitch_roll(R, plan.north_deg)
     ypr = (ypr[0] + float(rng.normal(0, 1.5)), ypr[1] + float(rng.normal(0, 0.3)), ypr[2] + float(rng.normal(0, 0.3)))
-    common = dict(time=when, capture_uuid=cap_uuid, gps=gps, yaw_pitch_roll=ypr, fnumber=FNUMBER, iso=ISO,
+    common: dict[str, Any] = dict(time=when, capture_uuid=cap_uuid, gps=gps, yaw_pitch_roll=ypr, fnumber=FNUMBER, iso=ISO,
                   focal_mm=plan.intrinsics.fx * PIXEL_MM, pixel_mm=PIXEL_MM,
-                  principal_mm=((plan.intrinsics.cx + 0.5) * PIXEL_MM, (plan.intrinsics.cy + 0.5) * PIXEL_MM),
+                  principal_mm=(plan.intrinsics.cx * PIXEL_MM, plan.intrinsics.cy * PIXEL_MM),  # OpenCV pixels, as Parrot's
                   distortion=plan.intrinsics.dist)
     e_h = light.horizontal
     files: dict[str, bytes] = {}
@@ -205,20 +213,23 @@ def render_capture(plan: PassPlan, renderer: Renderer, seq: int) -> dict[str, An
     if plan.options.sensor_noise:
         rgb = _rgb_sensor(rgb, rng)
     rgb_exposure = _quantise_exposure(1.0 / (900.0 * e_h))
-    files[f"{base}_RGB.JPG"] = encode_jpeg(rgb, ImageMeta(exposure_s=rgb_exposure, **common),  # type: ignore[arg-type]
+    files[f"{base}_RGB.JPG"] = encode_jpeg(rgb, ImageMeta(exposure_s=rgb_exposure, **common),
                                            quality=plan.options.jpeg_quality)
     irradiance = {b: lighting.E0[b] * e_h for b in BANDS}
     sunshine: list[int] = []
     gains: dict[str, int] = {}
     exposures: dict[str, float] = {"RGB": rgb_exposure}
     prev_t = float(plan.times[seq - 1]) if seq > 0 else t_s - 1.0
+    size = (plan.intrinsics.width, plan.intrinsics.height)
+    seen = render_bands(renderer, pose, size, light=light)  # global shutter: the capture's own pose
+    band_pitch = PIXEL_MM * BAND_SIZE[0] / size[0]
     for b in BANDS:
         a, blk, c = SENSOR_MODEL[b]
         # auto-exposure: a 50 % reflector under this light reaches ~40 % of the range
         radiance_ref = 0.5 * irradiance[b] / math.pi
         exposure = _quantise_exposure(26000.0 * FNUMBER**2 / (radiance_ref * a * ISO))
         exposures[b] = exposure
-        radiance = frame["bands"][b] * np.float32(lighting.E0[b] / math.pi)
+        radiance = seen[b] * np.float32(lighting.E0[b] / math.pi)
         dn = radiance * np.float32((a * exposure * ISO + c) / FNUMBER**2)
         band = _band_sensor(dn, blk, rng, plan.options.sensor_noise)
         gain = lighting.pick_gain(irradiance[b], SUNSHINE_INTEGRATION_MS)
@@ -227,7 +238,9 @@ def render_capture(plan: PassPlan, renderer: Renderer, seq: int) -> dict[str, An
         sunshine += [records[-1][1], records[-1][2]]
         meta = ImageMeta(exposure_s=exposure, band=b, central_nm=lighting.CENTRAL_NM[b], fwhm_nm=lighting.FWHM_NM[b],
                          rig_index=RIG_INDEX[b], sensor_model=(a, blk, c), irradiance=records,
-                         irradiance_calibration=_calibration_rows(b), **common)  # type: ignore[arg-type]
+                         irradiance_calibration=_calibration_rows(b),
+                         **{**common, "focal_mm": band_lens(b, *size).fx * band_pitch, "pixel_mm": band_pitch},
+                         optics=xmp_fisheye(b, *size))
         files[f"{base}_{b}.TIF"] = encode_tiff(band, meta)
     ids = frame["ids"]
     if ids.max(initial=0) > 65534:
@@ -251,7 +264,8 @@ def render_capture(plan: PassPlan, renderer: Renderer, seq: int) -> dict[str, An
               "sun_transmission": round(light.transmission, 4)}
     return {"files": files, "mask": mask_png.tobytes(), "ids": ids_png.tobytes(), "rgb_name": rgb_name,
             "record": {"capture": capture, "camera": camera,
-                       "pixels": {int(k): int(v) for k, v in zip(uniq, counts, strict=True)}},
+                       "pixels": {int(k): int(v) for k, v in zip(uniq, counts, strict=True)},
+                       "reflectance": _stock_reflectance(frame, ids, uniq[counts >= 20], e_h)},
             "frame": frame}
 
 
@@ -353,6 +367,31 @@ def _geotag(plan: PassPlan, t_s: float) -> tuple[float, float, float] | None:
     return None
 
 
+def _stock_reflectance(frame: dict[str, Any], ids: np.ndarray, stocks: np.ndarray, e_h: float) -> dict[int, list[float]]:
+    """Per stock in view, the median reflectance of its pixels in each band as seen from the RGB's own view
+    (GRE RED REG NIR): what reading the bands at the stock's pixels should give."""
+    out = {}
+    for sid in stocks:
+        sel = ids == sid
+        out[int(sid)] = [round(float(np.median(frame["bands"][b][sel])) / e_h, 6) for b in BANDS]
+    return out
+
+
+def _truth_reflectance(results: list[dict[str, Any]]) -> dict[str, dict[str, float | None]]:
+    """Per stock, the median over the captures that see it (>= 20 pixels) of its per-capture band medians,
+    and its NDVI (the reflectance stage's per-stock figures, from the truth)."""
+    per: dict[int, list[list[float]]] = {}
+    for r in results:
+        for sid, vals in r.get("reflectance", {}).items():
+            per.setdefault(int(sid), []).append(vals)
+    out = {}
+    for sid, rows in sorted(per.items()):
+        m = dict(zip(BANDS, np.median(np.asarray(rows), axis=0).tolist(), strict=True))
+        m["ndvi"] = (m["NIR"] - m["RED"]) / (m["NIR"] + m["RED"]) if m["NIR"] + m["RED"] > 0 else None
+        out[str(sid)] = {k: None if v is None else round(v, 6) for k, v in m.items()}
+    return out
+
+
 def _quantise_exposure(seconds: float) -> float:
     """Nearest 1/3-stop shutter time within 1/20000 .. 1/30 s."""
     stops = round(math.log2(max(seconds, 1e-9)) * 3) / 3
@@ -434,9 +473,12 @@ def _truth(plan: PassPlan, results: list[dict[str, Any]]) -> dict[str, Any]:
         "date": plan.options.date,
         "start": _iso(plan.start),
         "camera": plan.intrinsics.to_json(),
+        "band_rig": {b: {"R": np.round(R, 12).tolist(), "t": np.round(t, 6).tolist()} for b, (R, t) in
+                     ((b, band_to_rgb(b)) for b in BANDS)},  # X_band = R X_rgb + t (processing.band_rig)
         "cameras": [r["camera"] for r in results],
         "visible": {r["camera"]["name"]: sorted(r["pixels"]) for r in results},
         "pixels": {r["camera"]["name"]: {str(k): v for k, v in sorted(r["pixels"].items())} for r in results},
+        "reflectance": _truth_reflectance(results),
         "mutation": plan.mutation,
         "stocks_in_row": [s.id for s in plan.world.stocks_in_row(plan.row)],
         "gnss": {"model": plan.gnss_kind, "quality": plan.gnss.quality, "seed": plan.gnss.seed,

@@ -308,3 +308,32 @@ def test_cli_world_pass_preview(tmp_path: Path) -> None:
         assert _img(str(p)).shape[:2] == (120, 160)
     res = runner.invoke(main, ["sim", "preview", str(tmp_path / "w"), "--out", str(tmp_path / "p2")])
     assert res.exit_code != 0 and "not a pass folder" in res.output
+
+
+def test_bands_are_seen_through_the_real_sequoia_optics(ref: Path) -> None:
+    """Each band file carries its fisheye and rig tags (read back by processing), and the scene points the
+    RGB sees land where the band's lens and true rig pose put them: not where plain scaling reads them."""
+    from processing.band_rig import BandPose, project
+    from processing.sequoia_camera import read_sensor
+    from sim.render import Intrinsics
+
+    cap = _json(ref / "captures.json")[1]
+    truth = _json(ref / "truth.json")
+    intr = Intrinsics.from_json(_json(ref / "camera.json"))
+    rgb = read_sensor(ref / "images" / cap["rgb"])
+    assert rgb.kind == "perspective" and rgb.lens.cx == pytest.approx(intr.cx, abs=0.01)  # OpenCV pixels
+    depth = _img(ref / "depth" / f"{cap['rgb']}.png").astype(float) / 1000.0
+    green = _img(ref / "images" / cap["rgb"], cv2.IMREAD_COLOR)[:, :, 1].astype(float)
+    v, u = np.mgrid[4:H - 4:3, 4:W - 4:3].reshape(2, -1)
+    ok = depth[v, u] > 0
+    u, v = u[ok], v[ok]
+    pts = intr.ray_directions()[v * W + u].astype(float) * depth[v, u, None]
+    for b, index in zip(BANDS, range(4), strict=True):
+        sensor = read_sensor(ref / "images" / cap["bands"][b])
+        assert sensor.kind == "fisheye" and sensor.rig_index == index and (sensor.rig_relatives is None) == (b == "GRE")
+        band = _img(ref / "images" / cap["bands"][b]).astype(float)
+        q, seen = project(sensor, BandPose(np.asarray(truth["band_rig"][b]["R"]), np.asarray(truth["band_rig"][b]["t"])), pts)
+        qi = np.rint(q[seen]).astype(int)
+        in_3d = np.corrcoef(band[qi[:, 1], qi[:, 0]], green[v[seen], u[seen]])[0, 1]
+        scaled = np.corrcoef(band[v, u], green[v, u])[0, 1]
+        assert seen.mean() > 0.9 and in_3d > 0.6 and in_3d > scaled + 0.4, (b, in_3d, scaled)

@@ -23,7 +23,15 @@ from typing import Any
 
 import numpy as np
 
-from processing.band_rig import BandPose, project, read_rig
+from processing.band_rig import (
+    BandPose,
+    RowCapture,
+    estimate_row_rig,
+    project,
+    read_rig,
+    sfm_sensor,
+    write_rig,
+)
 from processing.context import MissingInput, StageContext
 from processing.geo import LocalFrame
 from processing.odometry import warp_of
@@ -37,6 +45,7 @@ from processing.stages.georef import read_georef
 logger = logging.getLogger(__name__)
 BANDS = ("GRE", "RED", "REG", "NIR")
 MAX_POINTS_PER_STOCK = 1500
+RIG_VIEWS = 4  # captures of the row the bands' rig poses are fitted on
 
 
 def run(ctx: StageContext) -> Path:
@@ -45,14 +54,15 @@ def run(ctx: StageContext) -> Path:
         return out
     stocks, views, captures = posed_stocks(ctx, "reflectance")
     homographies = _calibrated_homographies(ctx)
-    rig = read_rig(ctx.stage_dir("bands") / "bands_rig.json") or read_rig(ctx.acq_dir / "bands_rig.json")
+    rig = read_rig(ctx.stage_dir("bands") / "bands_rig.json") or read_rig(ctx.acq_dir / "bands_rig.json") \
+        or _row_rig(ctx, views, captures)
     masks = resolve_masks(ctx)
     images = ctx.images()
     samples: dict[int, dict[str, list[np.ndarray]]] = {sid: {b: [] for b in BANDS} for sid in stocks}
     seen: dict[int, int] = dict.fromkeys(stocks, 0)
     skipped = 0
     for k, view in enumerate(views):
-        ctx.report(k / max(len(views), 1), f"view {k + 1}/{len(views)}")
+        ctx.report(0.3 + 0.7 * k / max(len(views), 1), f"view {k + 1}/{len(views)}")
         mask = read_mask(mask_path(masks, view.name)) > 0 if masks else None
         hits = _stock_pixels(view, stocks, mask)
         if not hits:
@@ -83,6 +93,49 @@ def run(ctx: StageContext) -> Path:
     out.with_suffix(".part").replace(out)
     ctx.report(1.0, f"{sum(1 for v in result.values() if v['ndvi'] is not None)} stocks with NDVI")
     return out
+
+
+def _row_rig(ctx: StageContext, views: list[Any], captures: dict[str, dict]) -> dict[str, BandPose]:
+    """Each band's rig pose estimated from this row (``processing.band_rig.estimate_row_rig``) on
+    :data:`RIG_VIEWS` captures spread along it, written as ``reflectance/bands_rig.json`` with its residual;
+    bands whose files lack the lens tags are named once and left to the homography or the scaling."""
+    out = ctx.stage_dir("reflectance") / "bands_rig.json"
+    if out.is_file():
+        return read_rig(out)
+    pick = sorted(set(np.linspace(0, len(views) - 1, RIG_VIEWS + 2).round().astype(int)[1:-1])) if len(views) > 2 else range(len(views))
+    missing: dict[str, str] = {}
+    rows = [c for i in pick if (c := _row_capture(ctx.images(), views[i], captures[views[i].name], missing))]
+    for band, why in missing.items():
+        logger.warning("reflectance: %s; %s is not read in 3D but by %s", why, band,
+                       "the calibration's homography" if band in _calibrated_homographies(ctx) else "plain scaling")
+    rig = estimate_row_rig(rows, lambda f: ctx.report(0.3 * f, "fitting the bands' rig poses")) if rows else {}
+    out.parent.mkdir(parents=True, exist_ok=True)
+    write_rig(out, rig)
+    return rig
+
+
+def _row_capture(images: Path, view: Any, capture: dict, missing: dict[str, str]) -> RowCapture | None:
+    """One capture for the rig fit: the RGB image, its SfM points in its camera frame, the bands with lens tags."""
+    import cv2
+
+    bands = {}
+    for band, name in capture.get("bands", {}).items():
+        if band in missing or not (images / name).is_file():
+            continue
+        try:
+            sensor = _band_sensor(images / name)
+            pixels, _ = read_band(images / name)
+        except (CameraTagsMissing, MetadataError) as err:
+            missing[band] = str(err)
+            continue
+        bands[band] = (sensor, np.asarray(pixels, np.float32))
+    bgr = cv2.imread(str(images / view.name), cv2.IMREAD_COLOR) if bands else None
+    if bgr is None or not len(view.sparse):
+        return None
+    u, v, z = view.sparse.T
+    K = view.K
+    pts = np.column_stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones(len(z))]) * z[:, None]
+    return RowCapture(sfm_sensor(K, view.dist, view.size), bgr[:, :, ::-1], pts, bands)
 
 
 def posed_stocks(ctx: StageContext, who: str) -> tuple[dict[int, np.ndarray], list[Any], dict[str, dict]]:
@@ -215,6 +268,7 @@ def _at_size(view: Any, size: tuple[int, int]) -> Any:
     K = view.K.copy()
     K[0] *= size[0] / view.size[0]
     K[1] *= size[1] / view.size[1]
-    return dataclasses.replace(view, K=K, size=size)
+    sparse = view.sparse * [size[0] / view.size[0], size[1] / view.size[1], 1.0]  # pixels of K (u, v, depth)
+    return dataclasses.replace(view, K=K, size=size, sparse=sparse)
 
 
