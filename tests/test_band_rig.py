@@ -76,3 +76,40 @@ def test_reflectance_reads_a_band_in_3d_through_its_lens_and_pose(tmp_path: Path
     with caplog.at_level("WARNING"):
         fallback = _band_pixels(view, plain, pose, uv, pts, None, (480, 640))
     assert np.array_equal(fallback, scaled) and "Camera:FisheyePolynomial" in caplog.text
+
+
+def test_matched_rgb_features_take_the_sfm_points_under_them() -> None:
+    from processing.band_rig import LIFT_PX, lift, sfm_sensor
+
+    K = np.array([[500.0, 0, 319.5], [0, 500.0, 239.5], [0, 0, 1]])
+    rgb = sfm_sensor(K, np.array([-0.03, 0.01, 0.0002, -0.0001]), (640, 480))
+    rng = np.random.default_rng(1)
+    pts = np.column_stack([rng.uniform(-0.5, 0.5, 50), rng.uniform(-0.4, 0.4, 50), rng.uniform(1.0, 3.0, 50)])
+    px = rgb.project(pts)
+    near, far = px[:25] + 0.5 * LIFT_PX, px[25:] + 3 * LIFT_PX
+    idx, xyz = lift(rgb, np.vstack([near, far]), pts)
+    assert idx.tolist() == list(range(25)) and np.allclose(xyz, pts[:25])
+
+
+def test_a_row_capture_names_the_band_tags_it_lacks(tmp_path: Path) -> None:
+    import datetime as dt
+
+    import cv2
+
+    from processing.stages.dense import View
+    from processing.stages.reflectance import _row_capture
+    from sim.metadata import ImageMeta, encode_tiff
+    from sim.optics import xmp_fisheye
+
+    when = dt.datetime(2026, 6, 1, tzinfo=dt.UTC)
+    (tmp_path / "NIR.TIF").write_bytes(encode_tiff(np.zeros((480, 640), np.uint16), ImageMeta(
+        time=when, capture_uuid="0" * 32, band="NIR", pixel_mm=0.0075, optics=xmp_fisheye("NIR", 640, 480))))
+    (tmp_path / "RED.TIF").write_bytes(encode_tiff(np.zeros((480, 640), np.uint16), ImageMeta(
+        time=when, capture_uuid="0" * 32, band="RED", optics={"ModelType": "fisheye"})))
+    cv2.imwrite(str(tmp_path / "RGB.JPG"), np.zeros((480, 640, 3), np.uint8))
+    K = np.array([[500.0, 0, 319.5], [0, 500.0, 239.5], [0, 0, 1]])
+    view = View("RGB.JPG", K, np.eye(3), np.zeros(3), (640, 480), np.zeros(4), sparse=np.array([[319.5, 239.5, 2.0]]))
+    missing: dict[str, str] = {}
+    cap = _row_capture(tmp_path, view, {"bands": {"NIR": "NIR.TIF", "RED": "RED.TIF"}}, missing)
+    assert cap is not None and set(cap.bands) == {"NIR"} and np.allclose(cap.points, [[0.0, 0.0, 2.0]])
+    assert set(missing) == {"RED"} and "Camera:FisheyePolynomial" in missing["RED"] and "Camera:FisheyeAffineMatrix" in missing["RED"]
