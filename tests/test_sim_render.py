@@ -109,12 +109,17 @@ def test_bands_are_plausible_reflectances(small_plan) -> None:
 
 
 def test_band_files_carry_what_recovers_reflectance(small_plan) -> None:
-    """Invert SEQ-AN-01 with the file's own tags and the sunshine irradiance: the renderer's reflectance."""
+    """Invert SEQ-AN-01 with the file's own tags and the sunshine irradiance: the renderer's reflectance
+    (each band seen through its own lens, from its own position, as ``sim.optics`` renders it)."""
+    from sim.optics import render_bands
+
     plan, renderer = small_plan
     cap = render_capture(plan, renderer, 3)
     record = cap["record"]["capture"]
-    frame = cap["frame"]
-    e_h = plan.light(float(plan.times[3])).horizontal
+    t = float(plan.times[3])
+    e_h = plan.light(t).horizontal
+    seen = render_bands(renderer, Pose(*plan.drive.pose(t)), (plan.intrinsics.width, plan.intrinsics.height),
+                        light=plan.light(t))
     for band in ("RED", "NIR"):
         data = cap["files"][record["bands"][band]]
         xmp = read_xmp(data)
@@ -133,7 +138,7 @@ def test_band_files_carry_what_recovers_reflectance(small_plan) -> None:
         per_unit = next(float(r[2]) for r in cal if int(r[0]) == rec[3])
         assert abs(rec[1] / per_unit / irr - 1) < 0.02
         refl = math.pi * radiance / irr
-        expect = frame["bands"][band] / e_h
+        expect = seen[band] / e_h
         flat = cv2.GaussianBlur(expect.astype(np.float32), (0, 0), 0.5) > 0.05
         ratio = refl[flat] / (cv2.GaussianBlur(expect.astype(np.float32), (0, 0), 0.5)[flat])
         assert abs(np.median(ratio) - 1.0) < 0.03, band
