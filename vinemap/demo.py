@@ -132,15 +132,16 @@ def run(opts: DemoOptions, say: Say = print) -> DemoResult:
 
 # -- set-up ---------------------------------------------------------------------------------------------
 def _render_time(world: Path, opts: DemoOptions) -> float:
-    """Seconds one capture takes to render here (scene built first, then one timed frame)."""
+    """Seconds one capture takes to render here (scene built first, then one timed capture: the RGB, each
+    band through its own lens, the files encoded)."""
+    from sim.acquire import render_capture
     from sim.scenario import Scenario
 
     sc = Scenario.new(world, ROW, "reference", seed=opts.seed, width=opts.width, height=opts.height)
     renderer = sc.renderer()
     plan = sc.plan()
-    pose = sc.pose(float(plan.times[len(plan.times) // 2]))  # mid-row, stocks in view
     t0 = time.monotonic()
-    renderer.render(pose, plan.intrinsics)
+    render_capture(plan, renderer, len(plan.times) // 2)  # mid-row, stocks in view
     return time.monotonic() - t0
 
 
