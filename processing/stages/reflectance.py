@@ -2,9 +2,10 @@
 
 Each stock's 3D points are projected into every registered RGB view (georef poses); the projections that
 fall on that view's stock mask are the stock's pixels there. Each band reads them in 3D where the
-acquisition has the band's rig pose (``bands_rig.json`` in the work or acquisition folder,
-``processing.band_rig``) and the band file its factory lens (XMP, ``processing.sequoia_camera``): the
-points are projected through that band's own lens and pose. Otherwise they are carried by the RGB-to-band
+acquisition has the band's rig pose (``bands_rig.json`` given in the work ``bands/`` or acquisition folder,
+else estimated from the row itself and written as ``reflectance/bands_rig.json`` with its residual in band
+pixels: ``processing.band_rig.estimate_row_rig``) and the band file its factory lens (XMP,
+``processing.sequoia_camera``): the points are projected through that band's own lens and pose. Otherwise they are carried by the RGB-to-band
 homography (``camera.json`` ``"bands": {"NIR": {"homography": 3x3}, ...}`` from calibration), else the plain
 scaling between the image sizes (right only where the bands share the RGB's view, as the synthetic
 camera's do; on a real Sequoia ~850 px off, see ``processing/SEQUOIA_OPTICS.md``), and read as radiance (``processing.sequoia_meta``), divided by the sunshine
