@@ -120,26 +120,14 @@ def run_pass(acq: Path, work: Path, *, live: bool, masks: Path | None) -> dict[s
 
 
 def accuracy(acq: Path, work: Path, kind: str) -> dict[str, Any]:
-    import numpy as np
 
     from processing import recon_eval as E
 
     truth = json.loads((acq / "truth.json").read_text())
-    world = E.load_world(acq / truth.get("world", "world.json"))
     cams = json.loads((work / "georef" / "cameras.json").read_text())
     out: dict[str, Any] = E.camera_errors(cams, truth)
     out["scale_error"] = round(E.scale_error(cams, truth), 5)
-    row = E.truth_stocks(world, truth["row"])
-    # truth stocks of this pass: at least 300 pixels in at least 2 images
-    counts: dict[int, int] = {}
-    for px in truth["pixels"].values():
-        for sid, n in px.items():
-            if n >= 300:
-                counts[int(sid)] = counts.get(int(sid), 0) + 1
-    ids = [s.id for s in row if counts.get(s.id, 0) >= 2]
-    centres = np.array([c["center"] for c in truth["cameras"]])
-    seen = E.seen_surfaces([s for s in row if s.id in ids], truth, json.loads((acq / "camera.json").read_text()), acq / "ids")
-    tc = E.truth_centroids(row, E.lane_direction(row, centres), seen=seen)
+    tc, ids = E.pass_truth(acq)  # truth stocks of this pass: at least 300 pixels in at least 2 images
     st = json.loads((work / "stocks" / "stocks.json").read_text())
     score = E.score_stocks(st["stocks"], tc, ids)
     out.update({k: v for k, v in score.summary().items()})

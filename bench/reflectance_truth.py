@@ -71,18 +71,7 @@ def _matched(acq: Path, work: Path) -> dict[int, int]:
     """Reconstructed stock id -> truth stock id (Hungarian, 0.25 m, as bench/reconstruct.py)."""
     from processing import recon_eval as E
 
-    truth = json.loads((acq / "truth.json").read_text())
-    world = E.load_world(acq / truth.get("world", "world.json"))
-    row = E.truth_stocks(world, truth["row"])
-    counts: dict[int, int] = {}
-    for px in truth["pixels"].values():
-        for sid, n in px.items():
-            if n >= 300:
-                counts[int(sid)] = counts.get(int(sid), 0) + 1
-    ids = [s.id for s in row if counts.get(s.id, 0) >= 2]
-    centres = np.array([c["center"] for c in truth["cameras"]])
-    seen = E.seen_surfaces([s for s in row if s.id in ids], truth, json.loads((acq / "camera.json").read_text()), acq / "ids")
-    tc = E.truth_centroids(row, E.lane_direction(row, centres), seen=seen)
+    tc, ids = E.pass_truth(acq)
     pred = json.loads((work / "stocks" / "stocks.json").read_text())["stocks"]
     score = E.score_stocks(pred, tc, ids)
     return {int(pred[i].get("id", i + 1)): t for i, t in score.matched.items()}

@@ -351,3 +351,19 @@ def camera_errors(cameras: dict[str, Any], truth: dict[str, Any]) -> dict[str, f
         "camera_err_median_m": round(float(np.median(errs)), 4) if len(errs) else float("nan"),
         "camera_err_p95_m": round(float(np.percentile(errs, 95)), 4) if len(errs) else float("nan"),
     }
+
+
+def pass_truth(acq: Path) -> tuple[TruthCentroids, list[int]]:
+    """A rendered pass's truth stocks to score against: those of its row with >= 300 pixels in >= 2 of its
+    images, and the truth centroids of the surfaces its images see (``truth.json``, ``ids/``)."""
+    truth = json.loads((acq / "truth.json").read_text())
+    row = truth_stocks(load_world(acq / truth.get("world", "world.json")), truth["row"])
+    counts: dict[int, int] = {}
+    for px in truth["pixels"].values():
+        for sid, n in px.items():
+            if n >= 300:
+                counts[int(sid)] = counts.get(int(sid), 0) + 1
+    ids = [s.id for s in row if counts.get(s.id, 0) >= 2]
+    centres = np.array([c["center"] for c in truth["cameras"]])
+    seen = seen_surfaces([s for s in row if s.id in ids], truth, json.loads((acq / "camera.json").read_text()), acq / "ids")
+    return truth_centroids(row, lane_direction(row, centres), seen=seen), ids
