@@ -21,6 +21,7 @@ sys.path.insert(0, str(ROOT))
 
 
 def main() -> None:
+    from bench.support.demo_run import run_demo
     from processing.context import StageContext
     from processing.settings import ProcessingSettings
     from processing.stages import stocks
@@ -28,10 +29,11 @@ def main() -> None:
     from vinemap import demo
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("demo_out", type=Path, help="The folder a `vinemap demo --out` run left.")
+    ap.add_argument("demo_out", type=Path, nargs="?", help="The folder a `vinemap demo --out` run left "
+                    "(default: a seed-0 demo run first, as `make bench` does).")
     ap.add_argument("--scratch", type=Path, default=None, help="Where to copy it (default: a temporary folder).")
     args = ap.parse_args()
-    src = args.demo_out.resolve()
+    src = (args.demo_out or run_demo(Path(tempfile.mkdtemp(prefix="demo-trunks-src-")) / "demo")).resolve()
     dst = args.scratch or Path(tempfile.mkdtemp(prefix="demo-trunks-")) / "demo"
     if dst.exists():
         shutil.rmtree(dst)

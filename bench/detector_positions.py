@@ -25,7 +25,6 @@ import argparse
 import json
 import os
 import sqlite3
-import subprocess
 import sys
 import tempfile
 from pathlib import Path
@@ -82,15 +81,14 @@ def main() -> None:
     ap.add_argument("demos", nargs="*", type=Path, help="folders of finished `vinemap demo --out` runs")
     ap.add_argument("--model", action="append", type=Path, help="ONNX model (repeat to compare)")
     args = ap.parse_args()
+    from bench.support.demo_run import run_demo
     from processing.stages.detect import DEFAULT_MODEL
 
     args.model = args.model or [DEFAULT_MODEL]
     runs: dict[str, list[dict[str, Any]]] = {str(m): [] for m in args.model}
     with tempfile.TemporaryDirectory(prefix="vinemap-positions-") as tmp:
         if not args.demos:
-            args.demos = [Path(tmp) / "demo"]
-            cmd = [sys.executable, "-m", "vinemap", "demo", "--seed", "0", "--serve", "0", "--out", str(args.demos[0])]
-            subprocess.run(cmd, check=True, stdout=sys.stderr)
+            args.demos = [run_demo(Path(tmp) / "demo")]
         for i, demo in enumerate(args.demos):
             for j, model in enumerate(args.model):
                 runs[str(model)].append(rerun(demo.resolve(), model.resolve(), Path(tmp) / f"{i}-{j}"))

@@ -27,8 +27,13 @@ def main() -> None:
     from processing.settings import ProcessingSettings
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("work", type=Path, help="the worker's work directory (one folder per acquisition)")
+    parser.add_argument("work", type=Path, nargs="?",
+                        help="the worker's work directory (default: a seed-0 demo's, run first, as `make bench` does)")
     args = parser.parse_args()
+    if args.work is None:
+        from bench.support.demo_run import run_demo
+
+        args.work = run_demo(Path(tempfile.mkdtemp(prefix="vinemap-crops-demo-")) / "demo") / "work"
     folders = sorted(p.parent for p in args.work.glob("*/publish") if (p.parent / "ingest" / "acquisition.json").is_file())
     if not folders:
         raise SystemExit(f"no published acquisition under {args.work}")
