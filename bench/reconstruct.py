@@ -128,8 +128,7 @@ def accuracy(acq: Path, work: Path, kind: str) -> dict[str, Any]:
     cams = json.loads((work / "georef" / "cameras.json").read_text())
     out: dict[str, Any] = E.camera_errors(cams, truth)
     out["scale_error"] = round(E.scale_error(cams, truth), 5)
-    tc, ids = E.pass_truth(acq)  # truth stocks of this pass: at least 300 pixels in at least 2 images
-    row = E.truth_stocks(E.load_world(acq / truth.get("world", "world.json")), truth["row"])  # for the trunks
+    tc, ids, row = E.pass_truth(acq)  # truth stocks of this pass: at least 300 pixels in at least 2 images
     st = json.loads((work / "stocks" / "stocks.json").read_text())
     score = E.score_stocks(st["stocks"], tc, ids)
     out.update({k: v for k, v in score.summary().items()})

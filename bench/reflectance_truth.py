@@ -71,7 +71,7 @@ def _matched(acq: Path, work: Path) -> dict[int, int]:
     """Reconstructed stock id -> truth stock id (Hungarian, 0.25 m, as bench/reconstruct.py)."""
     from processing import recon_eval as E
 
-    tc, ids = E.pass_truth(acq)
+    tc, ids, _ = E.pass_truth(acq)
     pred = json.loads((work / "stocks" / "stocks.json").read_text())["stocks"]
     score = E.score_stocks(pred, tc, ids)
     return {int(pred[i].get("id", i + 1)): t for i, t in score.matched.items()}

@@ -400,9 +400,10 @@ def camera_errors(cameras: dict[str, Any], truth: dict[str, Any]) -> dict[str, f
     }
 
 
-def pass_truth(acq: Path) -> tuple[TruthCentroids, list[int]]:
+def pass_truth(acq: Path) -> tuple[TruthCentroids, list[int], list[TruthStock]]:
     """A rendered pass's truth stocks to score against: those of its row with >= 300 pixels in >= 2 of its
-    images, and the truth centroids of the surfaces its images see (``truth.json``, ``ids/``)."""
+    images, the truth centroids of the surfaces its images see (``truth.json``, ``ids/``), and the row's
+    truth stocks (for the trunk errors)."""
     truth = json.loads((acq / "truth.json").read_text())
     row = truth_stocks(load_world(acq / truth.get("world", "world.json")), truth["row"])
     counts: dict[int, int] = {}
@@ -413,4 +414,4 @@ def pass_truth(acq: Path) -> tuple[TruthCentroids, list[int]]:
     ids = [s.id for s in row if counts.get(s.id, 0) >= 2]
     centres = np.array([c["center"] for c in truth["cameras"]])
     seen = seen_surfaces([s for s in row if s.id in ids], truth, json.loads((acq / "camera.json").read_text()), acq / "ids")
-    return truth_centroids(row, lane_direction(row, centres), seen=seen), ids
+    return truth_centroids(row, lane_direction(row, centres), seen=seen), ids, row
