@@ -23,8 +23,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import sqlite3
 import sys
 import tempfile
 from pathlib import Path
@@ -35,53 +33,13 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-STAGES_KEPT = ("sfm", "georef")  # what detection does not change
-STAGES_RUN = ("detect", "dense", "stocks", "register")  # the worker's, in its order
-
-
-def rerun(demo: Path, model: Path, scratch: Path) -> dict[str, Any]:
-    """One demo folder's passes re-processed with ``model`` under ``scratch``; the demo's judgement."""
-    from processing.context import StageContext
-    from processing.pipeline import run_pipeline
-    from processing.publish import registered_position
-    from sim.scenario import Scenario
-    from vinemap import config
-    from vinemap import demo as demo_mod
-
-    db = sqlite3.connect(demo / "logbook.sqlite")
-    uuids = {r: db.execute("SELECT uuid FROM acquisitions WHERE role=?", (r,)).fetchone()[0]
-             for r in ("reference", "target")}  # fmt: skip
-    db.close()
-    os.environ["VINEMAP_CONFIG"] = str(demo / "vinemap.toml")
-    settings = config.load().processing.model_copy(update={"model": model})
-    for role, uuid in uuids.items():  # the reference first: the target registers onto its new map
-        src, work = demo / "work" / uuid, scratch / "work" / uuid
-        (work / "ingest").mkdir(parents=True)
-        for entry in (src / "ingest").iterdir():  # the prepared acquisition, its plan pointed at scratch
-            if entry.name != "acquisition.json":
-                (work / "ingest" / entry.name).symlink_to(entry.resolve())
-        plan = json.loads((src / "ingest" / "acquisition.json").read_text())
-        plan.update(acq_dir=str(work / "ingest"), work_dir=str(work))
-        if role == "target":
-            plan["reference_stocks"] = str(scratch / "work" / uuids["reference"] / "stocks" / "stocks.ply")
-        (work / "ingest" / "acquisition.json").write_text(json.dumps(plan))
-        for kept in STAGES_KEPT:
-            (work / kept).symlink_to((src / kept).resolve())
-        run_pipeline(StageContext(acq_dir=work / "ingest", work_dir=work, settings=settings), stages=STAGES_RUN)
-    result = json.loads((scratch / "work" / uuids["target"] / "register" / "result.json").read_text())
-    placed = [{"target_index": int(t["id"]), "status": t["status"], "ordinal": t["match"], "transform": t.get("transform"),
-               "xyz": registered_position(t) if t.get("transform") is not None else None}
-              for t in result["target"]]  # fmt: skip
-    scenarios = {k: Scenario.load(demo / "sim" / f"scenario-{k}.json") for k in uuids}
-    return demo_mod.judge(scratch, uuids, scenarios, placed)
-
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("demos", nargs="*", type=Path, help="folders of finished `vinemap demo --out` runs")
     ap.add_argument("--model", action="append", type=Path, help="ONNX model (repeat to compare)")
     args = ap.parse_args()
-    from bench.support.demo_run import run_demo
+    from bench.support.demo_run import reprocess, run_demo
     from processing.stages.detect import DEFAULT_MODEL
 
     args.model = args.model or [DEFAULT_MODEL]
@@ -91,7 +49,7 @@ def main() -> None:
             args.demos = [run_demo(Path(tmp) / "demo")]
         for i, demo in enumerate(args.demos):
             for j, model in enumerate(args.model):
-                runs[str(model)].append(rerun(demo.resolve(), model.resolve(), Path(tmp) / f"{i}-{j}"))
+                runs[str(model)].append(reprocess(demo.resolve(), Path(tmp) / f"{i}-{j}", update={"model": model.resolve()}))
                 print(f"{demo.name} {model.name}: {runs[str(model)][-1]['residual_median_m']} m", file=sys.stderr)
     # stocks every model placed correctly, per demo, so that the pooled figures compare like with like
     common = [set.intersection(*(set(runs[str(m)][i]["residuals_m"]) for m in args.model))

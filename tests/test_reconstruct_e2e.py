@@ -205,3 +205,44 @@ def test_the_same_input_gives_the_same_georeference(small_pass: Path, tmp_path: 
     a, b = ({c["name"]: c["center_local"] for c in r["cameras"]} for r in runs)
     assert len(a) == 12 and a == b
     assert runs[0]["transform_model_to_local"] == runs[1]["transform_model_to_local"]
+
+
+def test_a_row_split_in_two_models_is_joined(small_pass: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """No image of the row's first half matches one of its second (a missed trigger, a long step): the
+    mapper makes two models; both are kept, joined through the positions and the mount's attitude, and the
+    whole row's cameras and stocks come out where they are."""
+    import pycolmap
+
+    from processing.stages import sfm
+
+    match = sfm.FeatureStore._match
+
+    def cut(self: sfm.FeatureStore, a: object, b: object) -> None:
+        if a.image_id <= 6 < b.image_id:  # type: ignore[attr-defined]
+            return
+        match(self, a, b)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(sfm.FeatureStore, "_match", cut)
+    work = tmp_path / "work"
+    result = process_acquisition(small_pass, work, masks=small_pass / "masks")
+    summary = json.loads((work / "sfm" / "summary.json").read_text())
+    assert summary["registered"] == 12 and summary["models"] == [6, 6]
+    truth = {c["name"]: c for c in json.loads((small_pass / "truth.json").read_text())["cameras"]}
+    model = pycolmap.Reconstruction(str(work / "georef" / "model"))
+    frame = sfm.read_frame(work / "sfm")
+    assert frame is not None
+    for image in model.images.values():
+        t = truth[image.name]
+        centre = frame.to_local(np.array([t["center"]]))[0]
+        assert np.linalg.norm(image.projection_center() - centre) < 0.05, image.name
+        rel = image.cam_from_world().rotation.matrix() @ np.array(t["R_world_to_cam"]).T
+        # the second model came out of the mapper rolled by some 58 degrees; each 6-image model bends by up
+        # to 1.7 degrees at its far end (the unbroken row: 0.3)
+        assert np.degrees(np.arccos(np.clip((np.trace(rel) - 1) / 2, -1, 1))) < 2.5, image.name
+    doc = json.loads(result.stocks_json.read_text())
+    tc, ids = _truth_centroids(small_pass)
+    score = recon_eval.score_stocks(doc["stocks"], tc, ids)
+    assert score.recall == 1.0 and score.precision == 1.0, score.summary()
+    # the stock at the break is seen by no pair across it (their relative pose is unmeasured): a third of
+    # its points, so its centroid is off (20 cm); the others as in the unbroken row
+    assert sorted(score.errors_m)[2] < 0.07 and max(score.errors_m) < 0.25, score.summary()

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from pathlib import Path
 
@@ -260,6 +261,17 @@ def test_flow_points_of_a_textured_board_lie_on_it() -> None:
     P = pps[0].X[ok]
     assert len(P) > 5000
     assert np.median(np.abs(P[:, 1] - 1.5)) < 0.003 and np.abs(P[:, 1] - 1.5).max() < 0.05
+    # the chain broken after the pair (its neighbour has almost no points): what nothing contradicts is kept
+    k = slice(None, None, 60)  # one point in 60, all over the board
+    few = dataclasses.replace(pps[1], X=pps[1].X[k], xa=pps[1].xa[k], xb=pps[1].xb[k], za=pps[1].za[k], zb=pps[1].zb[k],
+                              depth_a=dense._raster(pps[1].xa[k], pps[1].za[k], (320, 240)),
+                              depth_b=dense._raster(pps[1].xb[k], pps[1].zb[k], (320, 240)))
+    alone = dense.consistent({0: pps[0], 1: few}, 0, views)
+    assert alone.sum() > 0.9 * len(alone) > 0.9 * ok.sum()
+    assert dense.consistent({0: pps[0]}, 0, views).all()  # a pair with no neighbour at all
+    wrong = dataclasses.replace(few, depth_a=0.5 * few.depth_a, depth_b=0.5 * few.depth_b)
+    contradicted = dense.consistent({0: pps[0], 1: wrong}, 0, views)
+    assert 0.005 * len(alone) < (alone & ~contradicted).sum() < 0.05 * len(alone)  # where it says otherwise, dropped
 
 
 def test_row_plane_and_prior_depth() -> None:

@@ -81,9 +81,9 @@ def run(opts: DemoOptions, say: Say = print) -> DemoResult:
     tgt_world = mutate(World.load(ref_world), date="2026-07-02", seed=opts.seed + 1).save(out / "sim" / "world-target.json")
     say(f"synthetic vineyard: {len(world.stocks)} stocks in {len(world.rows)} rows of {opts.length_m:.0f} m -> {out / 'sim'}")
     token = secrets.token_urlsafe(24)
-    render_s = _render_time(ref_world, opts)
+    render_s, live_s = _capture_seconds(ref_world, opts)
     result.seconds["setup"] = time.monotonic() - t0
-    say(f"the CPU renderer takes {render_s:.1f} s per capture at {opts.width}x{opts.height}")
+    say(f"a capture takes {render_s:.1f} s to render at {opts.width}x{opts.height} and {live_s:.1f} s to process live")
 
     config = out / "vinemap.toml"
     os.environ["VINEMAP_CONFIG"] = str(config)  # this process's worker reads the demo's config too
@@ -91,7 +91,7 @@ def run(opts: DemoOptions, say: Say = print) -> DemoResult:
     scenarios = {}
     for kind, world_path in (("reference", ref_world), ("target", tgt_world)):
         t0 = time.monotonic()
-        scenario = _scenario(kind, world_path, opts, render_s, out)
+        scenario = _scenario(kind, world_path, opts, render_s + live_s, out)
         scenarios[kind] = scenario
         _write_config(config, out, scenario, token)
         say(f"{kind} pass: the virtual tractor drives row {ROW} ({scenario.duration_wall_s:.0f} s at "
@@ -136,9 +136,15 @@ def run(opts: DemoOptions, say: Say = print) -> DemoResult:
 
 
 # -- set-up ---------------------------------------------------------------------------------------------
-def _render_time(world: Path, opts: DemoOptions) -> float:
-    """Seconds one capture takes to render here (scene built first, then one timed capture: the RGB, each
-    band through its own lens, the files encoded)."""
+def _capture_seconds(world: Path, opts: DemoOptions) -> tuple[float, float]:
+    """Seconds one capture takes here: to render (scene built first, then one timed capture: the RGB,
+    each band through its own lens, the files encoded), and to process live (its features and, with
+    ``live_detect``, its stock masks: the worker does both while the row is driven)."""
+    import tempfile
+
+    from processing.settings import ProcessingSettings
+    from processing.stages.detect import Detector, read_rgb
+    from processing.stages.sfm import SfmOptions, extract
     from sim.acquire import render_capture
     from sim.scenario import Scenario
 
@@ -146,17 +152,31 @@ def _render_time(world: Path, opts: DemoOptions) -> float:
     renderer = sc.renderer()
     plan = sc.plan()
     t0 = time.monotonic()
-    render_capture(plan, renderer, len(plan.times) // 2)  # mid-row, stocks in view
-    return time.monotonic() - t0
+    capture = render_capture(plan, renderer, len(plan.times) // 2)  # mid-row, stocks in view
+    render_s = time.monotonic() - t0
+    settings = ProcessingSettings()  # type: ignore[call-arg]
+    detector = Detector(settings.model, threads=1) if settings.live_detect else None
+    with tempfile.TemporaryDirectory(prefix="vinemap-demo-") as tmp:
+        image = Path(tmp) / capture["rgb_name"]
+        image.write_bytes(capture["files"][capture["rgb_name"]])
+        t0 = time.monotonic()
+        extract(image, SfmOptions.from_settings(settings))
+        if detector is not None:
+            rgb, size = read_rgb(image, detector.decode_size)
+            detector.detect([rgb], [size], labels=False)
+        live_s = time.monotonic() - t0
+    return render_s, live_s
 
 
-def _scenario(kind: str, world: Path, opts: DemoOptions, render_s: float, out: Path) -> Any:
+def _scenario(kind: str, world: Path, opts: DemoOptions, capture_s: float, out: Path) -> Any:
     from sim.acquire import DEFAULTS
     from sim.scenario import Scenario, write_calibration
 
     cruise = float(DEFAULTS[kind]["cruise_mps"])
-    # a trigger every SPACING_M must leave the camera ~2 renders of time (encoding, bands, a busy host)
-    scale = min(1.0, SPACING_M / (cruise * 2.0 * max(render_s, 0.05)))
+    # a trigger every SPACING_M must leave twice the time a capture takes, rendered and processed live: a
+    # capture taken late is a long step, and a few in a row split the row's model (measured: four steps of
+    # 0.75-0.8 m in a demo run whose budget counted the render alone)
+    scale = min(1.0, SPACING_M / (cruise * 2.0 * max(capture_s, 0.05)))
     seed = opts.seed * 10 + (1 if kind == "target" else 0)
     sc = Scenario.new(world, ROW, kind, seed=seed, start_in_s=20.0, width=opts.width, height=opts.height,
                       time_scale=scale, truth=f"truth-{kind}",

@@ -57,6 +57,7 @@ REPROJ_PX = 1.5
 MV_REL = 0.01  # depth agreement with a third view, relative to the depth
 MV_MIN_M = 0.005
 MIN_ANGLE_DEG = 1.5
+ISOLATED_SHARE = 0.25  # a pair whose neighbours have fewer points than this share of its own stands alone
 MAX_DEPTH_M = 8.0
 ROW_PLANE_VIEWS = 40  # views whose sparse stock points find the row's plane (evenly spread along the row)
 # with a rolling shutter the row poses are fitted (processing.rolling_shutter), not known: the mount's
@@ -386,33 +387,45 @@ def pair_points(fa: Frame, fb: Frame, flow: PairFlow, stride: int = 1, motion: R
     return PairPoints(flow.a, flow.b, X, xa, xb, za, zb, _raster(xa, za, fa.view.size), _raster(xb, zb, fb.view.size), rgb)
 
 
-def _agrees(depth_map: np.ndarray, xy: np.ndarray, z: np.ndarray, slack: float = 1.0) -> np.ndarray:
+def _agrees(depth_map: np.ndarray, xy: np.ndarray, z: np.ndarray, slack: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """Whether the depth map agrees with depths ``z`` at ``xy``, and whether it has a depth there."""
     h, w = depth_map.shape
     xi = np.round(xy).astype(int)
     ok = (xi[:, 0] >= 0) & (xi[:, 0] < w) & (xi[:, 1] >= 0) & (xi[:, 1] < h)
     d = np.full(len(z), np.nan)
     d[ok] = depth_map[xi[ok, 1], xi[ok, 0]]
     with np.errstate(invalid="ignore"):
-        return np.abs(d - z) < np.maximum(MV_REL * slack * z, MV_MIN_M)
+        return np.abs(d - z) < np.maximum(MV_REL * slack * z, MV_MIN_M), np.isfinite(d)
 
 
 def consistent(pairs: dict[int, PairPoints], k: int, views: list[View], motion: RowMotion | None = None) -> np.ndarray:
     """Points of pair ``k`` (views k, k+1) whose depth another pair's depth map confirms, in views k-1..k+2:
-    a third view agrees. ``pairs`` maps a pair's first view index to its points (neighbours of k)."""
+    a third view agrees. ``pairs`` maps a pair's first view index to its points (neighbours of k).
+
+    Where the chain of views breaks around the pair (a long step, a missed or unposed image: each
+    neighbouring pair has under ``ISOLATED_SHARE`` of its points), no third view can confirm; there the
+    points no other depth map contradicts are kept too."""
     pp = pairs[k]
     ok = np.zeros(len(pp.X), bool)
+    seen = np.zeros(len(pp.X), bool)
     slack = 1.0 if motion is None else RS_SLACK
+    checks = []
     if k - 1 in pairs:  # view k, seen by pair (k-1, k) as its second view
-        ok |= _agrees(pairs[k - 1].depth_b, pp.xa, pp.za, slack)
+        checks.append((pairs[k - 1].depth_b, pp.xa, pp.za))
     if k + 1 in pairs:  # view k+1, first view of pair (k+1, k+2)
-        ok |= _agrees(pairs[k + 1].depth_a, pp.xb, pp.zb, slack)
+        checks.append((pairs[k + 1].depth_a, pp.xb, pp.zb))
     for view, maps in ((k - 1, [(k - 1, "depth_a"), (k - 2, "depth_b")]), (k + 2, [(k + 1, "depth_b"), (k + 2, "depth_a")])):
         got = [getattr(pairs[j], attr) for j, attr in maps if j in pairs]
         if not got or not 0 <= view < len(views):
             continue
         uv, z = views[view].project(pp.X) if motion is None else motion.project(view, views[view], pp.X)
-        for m in got:
-            ok |= _agrees(m, uv, z, slack)
+        checks += [(m, uv, z) for m in got]
+    for depth_map, xy, z in checks:
+        agree, has = _agrees(depth_map, xy, z, slack)
+        ok |= agree
+        seen |= has
+    if all(len(pairs[j].X) < ISOLATED_SHARE * len(pp.X) for j in (k - 1, k + 1) if j in pairs):
+        ok |= ~seen
     return ok
 
 
@@ -428,15 +441,25 @@ class DenseResult:
 
 
 def densify(views: list[View], images: Path, masks: Path | None, *, threads: int = 2, stride: int = 1, progress: Any = None,
-            motion: RowMotion | None = None) -> DenseResult:
+            motion: RowMotion | None = None, breaks: set[int] | None = None) -> DenseResult:
     """Points of every neighbouring pair of ``views`` (in driving order) passing all checks; ``motion``: the
-    RGB's rolling shutter (None: a global shutter)."""
+    RGB's rolling shutter (None: a global shutter); ``breaks``: pairs (by first view) not to match, whose
+    relative pose no feature measured (the two views are in different models of a split row)."""
     with limit_blas(1):
-        return _densify(views, images, masks, threads=threads, stride=stride, progress=progress, motion=motion)
+        return _densify(views, images, masks, threads=threads, stride=stride, progress=progress, motion=motion,
+                        breaks=breaks or set())
+
+
+def _no_points(a: Frame, b: Frame, ia: int, ib: int) -> PairPoints:
+    def none(v: View) -> np.ndarray:
+        return np.full((v.size[1], v.size[0]), np.nan, np.float32)
+
+    z2, z1 = np.zeros((0, 2)), np.zeros(0)
+    return PairPoints(ia, ib, np.zeros((0, 3)), z2, z2, z1, z1, none(a.view), none(b.view), np.zeros((0, 3), np.uint8))
 
 
 def _densify(views: list[View], images: Path, masks: Path | None, *, threads: int, stride: int, progress: Any,
-             motion: RowMotion | None) -> DenseResult:
+             motion: RowMotion | None, breaks: set[int]) -> DenseResult:
     import cv2
 
     cv2.setNumThreads(max(1, threads))
@@ -456,6 +479,8 @@ def _densify(views: list[View], images: Path, masks: Path | None, *, threads: in
         return frames[i]
 
     def work(k: int) -> PairPoints:
+        if k in breaks:
+            return _no_points(frames[k], frames[k + 1], k, k + 1)
         tf = time.perf_counter()
         fl = pair_flow(frames[k], frames[k + 1], k, k + 1)
         t1 = time.perf_counter()
@@ -522,8 +547,10 @@ def run(ctx: StageContext) -> Path:
     views = make_views(rec, names, long_side)
     motion = row_motion(ctx.acq_dir / "captures.json", ctx.images(), views, rec) if getattr(
         ctx.settings, "rolling_shutter", True) else None
+    model_of = {c["name"]: c.get("model", 0) for c in cams["cameras"]}
+    breaks = {k for k in range(len(names) - 1) if model_of[names[k]] != model_of[names[k + 1]]}
     res = densify(views, ctx.images(), masks, threads=int(getattr(ctx.settings, "threads", 2)), progress=ctx.report,
-                  motion=motion)
+                  motion=motion, breaks=breaks)
     if (warp := warp_of(cams)) is not None:  # triangulated with the model's poses, then moved as the cameras were
         res.points = warp.apply(res.points)
     frame = LocalFrame.from_json(cams) if cams.get("georeferenced") else None

@@ -45,7 +45,7 @@ import numpy as np
 from processing.context import MissingInput, StageContext, StageError
 from processing.geo import GcpFile, LocalFrame, read_gcp, read_geo, transform, working_crs
 from processing.odometry import AlongTrackWarp, along_track_warp
-from processing.stages.sfm import Prior, priors_from_geo, read_frame, read_model, resolve_geo
+from processing.stages.sfm import Prior, join_models, priors_from_geo, read_frame, read_models, resolve_geo
 
 logger = logging.getLogger(__name__)
 
@@ -151,6 +151,46 @@ def level(rec: Any, images_dir: Path, method: str = "auto") -> tuple[np.ndarray,
         if method == "imu":
             raise GeorefError("no camera angle values (XMP Camera:Pitch/Roll) in the images")
     return g_up, info
+
+
+def level_models(parts: list[Any], images_dir: Path, method: str = "auto", priors: dict[str, Prior] | None = None) -> tuple[Any, dict[str, Any]]:
+    """The sub-models of a split row joined into one (the first is the largest); returns it, and per model
+    the roll and shift applied.
+
+    Each further model is turned about the row's direction to the attitude of the first, a levelling
+    (:func:`level`) of each setting it (the positions of a strip leave that roll free), then moved so that
+    its image nearest in driving order to one already joined sits where the positions put it relative to
+    that one: a receiver's error drifts slowly, so the step between two fixes a few seconds apart is good
+    to centimetres where each fix is a metre off."""
+    import pycolmap
+
+    priors = priors or {}
+    up0 = level(parts[0], images_dir, method)[0]
+    every = np.array([c for part in parts for c in camera_centres(part).values()])
+    axis = np.linalg.svd(every - every.mean(axis=0))[2][0]  # the row's direction (a short model has none)
+    joined = {parts[0].image(i).name: (i, parts[0]) for i in parts[0].reg_image_ids()}
+    info: dict[str, Any] = {"images": [p.num_reg_images() for p in parts], "roll_deg": [0.0], "shift_m": [[0.0, 0.0, 0.0]]}
+    for part in parts[1:]:
+        mean = np.array(list(camera_centres(part).values())).mean(axis=0)
+        up = level(part, images_dir, method)[0]
+        a, b = up - (up @ axis) * axis, up0 - (up0 @ axis) * axis  # both across the track
+        theta = math.atan2(float(np.cross(a, b) @ axis), float(a @ b))
+        R = _rotvec(axis * theta)
+        part.transform(pycolmap.Sim3d(1.0, pycolmap.Rotation3d(R), mean - R @ mean))  # about its centre
+        shift = np.zeros(3)
+        mine = [(i, part.image(i).name) for i in part.reg_image_ids() if part.image(i).name in priors]
+        theirs = [(i, n) for n, (i, _) in joined.items() if n in priors]
+        if mine and theirs:
+            (i, ni), (j, nj) = min(((m, t) for m in mine for t in theirs), key=lambda mt: abs(mt[0][0] - mt[1][0]))
+            other = joined[nj][1].image(j).projection_center()
+            step = np.array(priors[ni].position) - np.array(priors[nj].position)
+            shift = other + step - part.image(i).projection_center()
+            part.transform(pycolmap.Sim3d(1.0, pycolmap.Rotation3d(np.eye(3)), shift))
+        joined.update({part.image(i).name: (i, part) for i in part.reg_image_ids()})
+        info["roll_deg"].append(round(math.degrees(theta), 3))
+        info["shift_m"].append([round(float(v), 4) for v in shift])
+    logger.info("georef: %d models joined: %s", len(parts), info)
+    return join_models(parts), info
 
 
 def ground_up(rec: Any, *, max_angle_deg: float = 30.0, seed: int = 0) -> tuple[np.ndarray, dict[str, Any]]:
@@ -469,7 +509,6 @@ def run(ctx: StageContext) -> Path:
         return out
     t0 = time.perf_counter()
     sfm_dir = ctx.stage_dir("sfm")
-    rec = read_model(sfm_dir)
     summary = json.loads((sfm_dir / "summary.json").read_text()) if (sfm_dir / "summary.json").is_file() else {}
     frame = read_frame(sfm_dir)
     geo_path = resolve_geo(ctx)
@@ -480,8 +519,13 @@ def run(ctx: StageContext) -> Path:
             frame = frame_geo
         elif frame.to_json() != frame_geo.to_json():
             raise GeorefError(f"{geo_path} changed since the sfm stage ran (local frame differs)")
+    parts = read_models(sfm_dir)
+    method = getattr(ctx.settings, "level", "auto")
+    rec, joined = level_models(parts, ctx.images(), method, priors) if len(parts) > 1 else (parts[0], None)
     centres = camera_centres(rec)
-    up, level_info = level(rec, ctx.images(), getattr(ctx.settings, "level", "auto"))
+    up, level_info = level(rec, ctx.images(), method)
+    if joined is not None:
+        level_info["models"] = joined
     ctx.report(0.3, "levelled")
     obs = [Observation(c, np.array(priors[n].position), priors[n].sigma_h, priors[n].sigma_v, "camera", n) for n, c in centres.items() if n in priors]
     gcp_path = ctx.gcp_path or (ctx.acq_dir / "gcp_list.txt" if (ctx.acq_dir / "gcp_list.txt").is_file() else None)
@@ -519,6 +563,11 @@ def run(ctx: StageContext) -> Path:
     names = summary.get("registered_names", []) + summary.get("unregistered_names", [])
     names += [n for n in centres if n not in names]
     cams = [_camera_entry(n, centres, sim, warp, frame if georeferenced else None, priors) for n in names]
+    if len(parts) > 1:  # which model of a split row each image is in (the dense stage pairs within one)
+        model_of = {part.image(i).name: k for k, part in enumerate(parts) for i in part.reg_image_ids()}
+        for c in cams:
+            if c["name"] in model_of:
+                c["model"] = model_of[c["name"]]
     doc = {
         "georeferenced": georeferenced,
         "crs": frame.to_json()["crs"] if frame else None,

@@ -440,11 +440,14 @@ class SfmSummary:
     mean_reprojection_px: float
     priors: int
     fixed_camera: bool
+    models: list[int] = field(default_factory=list)  # images of each model the mapper made (several: models/<k>)
     seconds: dict[str, float] = field(default_factory=dict)
 
 
-def map_database(db_path: Path, images_dir: Path, out_dir: Path, *, fixed_camera: bool, use_priors: bool, options: SfmOptions, scale: float = 1.0) -> Any:
-    """Incremental mapping of the database; returns the largest reconstruction (pycolmap.Reconstruction).
+def map_database(db_path: Path, images_dir: Path, out_dir: Path, *, fixed_camera: bool, use_priors: bool, options: SfmOptions, scale: float = 1.0) -> tuple[list[Any], list[int]]:
+    """Incremental mapping of the database; returns the reconstructions (pycolmap.Reconstruction) kept, the
+    largest first, and the sizes of all the mapper made: where the row split into several and there are
+    positions, all of them (to be joined), else the largest.
 
     ``scale`` is native / working resolution: pixel thresholds are scaled with it since the features are
     stored at native coordinates."""
@@ -494,11 +497,54 @@ def map_database(db_path: Path, images_dir: Path, out_dir: Path, *, fixed_camera
     if not recs:
         shutil.rmtree(tmp, ignore_errors=True)
         raise SfmError("incremental mapping found no initial image pair")
-    best = max(recs.values(), key=lambda r: r.num_reg_images())
-    if len(recs) > 1:
-        logger.warning("row split into %d models; keeping the largest (%d images)", len(recs), best.num_reg_images())
+    models = sorted(recs.values(), key=lambda r: -r.num_reg_images())
     shutil.rmtree(tmp, ignore_errors=True)
-    return best
+    sizes = [m.num_reg_images() for m in models]
+    if len(models) == 1:
+        return models, sizes
+    if not use_priors:  # no common frame to join them in
+        logger.warning("row split into %d models (%s images) and no positions to join them: keeping the largest", len(models), sizes)
+        return models[:1], sizes
+    logger.warning("row split into %d models (%s images): joined through their positions", len(models), sizes)
+    return models, sizes
+
+
+def join_models(models: list[Any]) -> Any:
+    """One reconstruction of the sub-models a row split into (a missed trigger, a long step, a blurred
+    frame), the largest first, each where the mapper put it: in the frame of the positions. A strip's
+    positions are nearly collinear and leave each model's roll about the row axis to chance (measured 4.5
+    and 9.8 degrees on the two halves of a demo row), which the georef stage levels model by model
+    (``georef.level_models``); returns a new reconstruction."""
+    import pycolmap
+
+    base = pycolmap.Reconstruction(models[0])
+    for m in models[1:]:
+        _add_model(base, m)
+    return base
+
+
+def _add_model(base: Any, m: Any) -> None:
+    """Frames, images and points of ``m`` added to ``base`` (one database: ids do not collide)."""
+    import pycolmap
+
+    for fid in m.reg_frame_ids():
+        f = m.frame(fid)
+        frame = pycolmap.Frame()
+        frame.frame_id = fid
+        frame.rig_id = f.rig_id
+        for d in f.data_ids:
+            frame.add_data_id(d)
+        frame.rig_from_world = f.rig_from_world
+        base.add_frame(frame)
+        for d in f.data_ids:
+            img = m.image(d.id)
+            points = [pycolmap.Point2D(p.xy) for p in img.points2D]
+            new = pycolmap.Image(name=img.name, points2D=points, camera_id=img.camera_id, image_id=img.image_id)
+            new.frame_id = fid
+            base.add_image(new)
+        base.register_frame(fid)
+    for p in m.points3D.values():
+        base.add_point3D(p.xyz, p.track, p.color)
 
 
 def run(ctx: StageContext) -> Path:
@@ -545,14 +591,14 @@ def run(ctx: StageContext) -> Path:
     t1 = time.perf_counter()
     use_priors = known >= 3
     scale = max(native) / min(options.image_size, max(native))
-    rec = map_database(out / "database.db", ctx.images(), out / "model", fixed_camera=fixed_camera, use_priors=use_priors, options=options, scale=scale)
+    parts, models = map_database(out / "database.db", ctx.images(), out / "model", fixed_camera=fixed_camera, use_priors=use_priors, options=options, scale=scale)
     seconds["map"] = time.perf_counter() - t1
-    model_tmp = out / "model.part"
-    shutil.rmtree(model_tmp, ignore_errors=True)
-    model_tmp.mkdir()
-    rec.write_binary(str(model_tmp))
-    shutil.rmtree(out / "model", ignore_errors=True)
-    model_tmp.rename(out / "model")
+    rec = join_models(parts)
+    _write_model(rec, out / "model")
+    shutil.rmtree(out / "models", ignore_errors=True)
+    if len(parts) > 1:  # each as the mapper made it, for the georef stage to level one by one
+        for k, part in enumerate(parts):
+            _write_model(part, out / "models" / str(k))
     reg = {rec.image(i).name for i in rec.reg_image_ids()}
     summary = SfmSummary(
         images=len(images),
@@ -563,12 +609,22 @@ def run(ctx: StageContext) -> Path:
         mean_reprojection_px=float(rec.compute_mean_reprojection_error()),
         priors=known,
         fixed_camera=fixed_camera,
+        models=models,
         seconds={**seconds, "total": time.perf_counter() - t0},
     )
     (out / "summary.json").write_text(json.dumps(asdict(summary), indent=2) + "\n")
     logger.info("sfm: %d of %d images registered, %d points, %.2f px", summary.registered, summary.images, summary.points3d, summary.mean_reprojection_px)
     ctx.report(1.0, f"{summary.registered}/{summary.images} images posed")
     return out
+
+
+def _write_model(rec: Any, path: Path) -> None:
+    tmp = path.with_name(path.name + ".part")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    rec.write_binary(str(tmp))
+    shutil.rmtree(path, ignore_errors=True)
+    tmp.rename(path)
 
 
 def read_model(sfm_dir: Path) -> Any:
@@ -578,6 +634,14 @@ def read_model(sfm_dir: Path) -> Any:
     if not model.is_dir():
         raise MissingInput(f"no SfM model in {sfm_dir}")
     return pycolmap.Reconstruction(str(model))
+
+
+def read_models(sfm_dir: Path) -> list[Any]:
+    """The models a split row was mapped in (``models/<k>``, the largest first), else the one model."""
+    import pycolmap
+
+    parts = sorted((p for p in (Path(sfm_dir) / "models").glob("*") if p.is_dir()), key=lambda p: int(p.name))
+    return [pycolmap.Reconstruction(str(p)) for p in parts] if len(parts) > 1 else [read_model(sfm_dir)]
 
 
 def read_frame(sfm_dir: Path) -> LocalFrame | None:
