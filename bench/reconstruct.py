@@ -159,14 +159,15 @@ def run_pass(acq: Path, work: Path, *, live: bool, masks: Path | None, overrides
 
 
 def accuracy(acq: Path, work: Path, kind: str) -> dict[str, Any]:
-
+    from bench.support.passes import row_pose_cameras
     from processing import recon_eval as E
 
     truth = json.loads((acq / "truth.json").read_text())
     cams = json.loads((work / "georef" / "cameras.json").read_text())
     out: dict[str, Any] = E.camera_errors(cams, truth)
     out["scale_error"] = round(E.scale_error(cams, truth), 5)
-    tc, ids, row = E.pass_truth(acq)  # truth stocks of this pass: at least 300 pixels in at least 2 images
+    # truth stocks of this pass (at least 300 pixels in at least 2 images), seen row by row under a rolling shutter
+    tc, ids, row = E.pass_truth(acq, row_pose_cameras(acq))
     st = json.loads((work / "stocks" / "stocks.json").read_text())
     score = E.score_stocks(st["stocks"], tc, ids)
     out.update({k: v for k, v in score.summary().items()})

@@ -438,11 +438,14 @@ def camera_errors(cameras: dict[str, Any], truth: dict[str, Any]) -> dict[str, f
     }
 
 
-def pass_truth(acq: Path) -> tuple[TruthCentroids, list[int], list[TruthStock]]:
+def pass_truth(acq: Path, cameras: list[dict[str, Any]] | None = None) -> tuple[TruthCentroids, list[int], list[TruthStock]]:
     """A rendered pass's truth stocks to score against: those of its row with >= 300 pixels in >= 2 of its
     images, the truth centroids of the surfaces its images see (``truth.json``, ``ids/``), and the row's
-    truth stocks (for the trunk errors)."""
+    truth stocks (for the trunk errors). ``cameras``: truth.json's cameras with ``row_poses`` (a rolling
+    shutter, each image row seen from its own pose; the sim gives them), instead of one pose per image."""
     truth = json.loads((acq / "truth.json").read_text())
+    if cameras is not None:
+        truth = {**truth, "cameras": cameras}
     row = truth_stocks(load_world(acq / truth.get("world", "world.json")), truth["row"])
     counts: dict[int, int] = {}
     for px in truth["pixels"].values():

@@ -77,3 +77,23 @@ def first_captures(acq: Path, n: int | None) -> Path:
     shutil.rmtree(out, ignore_errors=True)
     tmp.rename(out)
     return out
+
+
+def row_pose_cameras(acq: Path) -> list[dict] | None:
+    """A rendered pass's truth cameras, each with the pose of every image row (``row_poses``) where its RGB
+    has a rolling shutter, for ``recon_eval.pass_truth`` / ``seen_surfaces``; None for a global shutter."""
+    import numpy as np
+
+    from sim.acquire import plan_pass, row_exposures
+
+    truth = json.loads((acq / "truth.json").read_text())
+    camera = json.loads((acq / "camera.json").read_text())
+    if not any(float(c.get("readout_s") or 0.0) > 0 for c in truth["cameras"]):
+        return None
+    plan = plan_pass(acq / truth.get("world", "world.json"), truth["row"], truth["kind"], truth["seed"], width=camera["width"],
+                     height=camera["height"])
+    cams = []
+    for c in truth["cameras"]:
+        poses = row_exposures(plan.drive, float(c["t_s"]), float(c["readout_s"]), int(camera["height"]))
+        cams.append({**c, "row_poses": (np.array([q.center for q in poses]), np.array([q.R_world_to_cam for q in poses]))})
+    return cams
