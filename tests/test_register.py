@@ -235,7 +235,7 @@ def test_paper_method_works_only_when_the_passes_line_up() -> None:
     assert register(ref.points, ref.stock_id, tgt.points, tgt.stock_id)["target"][0]["match"] is not None
 
 
-def test_a_split_stock_is_reported_as_two_fragments() -> None:
+def test_a_split_stock_keeps_its_identity_on_its_largest_piece() -> None:
     ref, tgt, truth = make_pair(
         5, 20, drift=Drift(along_m=4, across_m=1), points_per_stock=600, dead_frac=0, new_frac=0,
         merged_pair=False, start_shift=(0, 0), end_shift=(0, 0),
@@ -246,7 +246,8 @@ def test_a_split_stock_is_reported_as_two_fragments() -> None:
     ids[sel] = np.where(tgt.points[sel, 2] > np.percentile(tgt.points[sel, 2], 60), 9999, victim)  # top apart
     result = register(ref.points, ref.stock_id, tgt.points, ids)
     parts = [t for t in result["target"] if t["id"] in (victim, 9999)]
-    assert [t["status"] for t in parts] == ["fragment", "fragment"]
+    by_id = {t["id"]: t for t in parts}  # the bottom 60 % of its points, and the top 40 %
+    assert by_id[victim]["status"] == "matched" and by_id[9999]["status"] == "fragment"
     assert {t["match"] for t in parts} == set(truth.reference_ids[victim])
     assert result["unmatched_reference"] == []
     assert all(t["status"] == "matched" for t in result["target"] if t["id"] not in (victim, 9999))

@@ -434,7 +434,7 @@ def judge(out: Path, uuids: dict[str, str], scenarios: dict[str, Any], placed: l
         if t_id is None:
             continue  # a target stock no truth stock explains (a fragment, a false stock)
         judged += 1
-        if o["status"] == "matched" and o["ordinal"] is not None:
+        if o["status"] in ("matched", "fragment") and o["ordinal"] is not None:  # a fragment: a piece of it
             ok = ref_truth.get(o["ordinal"]) == t_id
         else:
             ok = t_id not in ref_truth_ids  # "new" is right only for a stock the reference never had

@@ -16,7 +16,8 @@ The result (``registration.result``) is what ``result.json`` holds (``Registrati
 ``centroid`` is where the stock stands: the position given with it (``register``'s ``*_positions``: the
 stocks stage's trunk axis), else the mean of its points. ``status`` is ``matched``, ``new`` (no reference stock: planted, or outside the reference pass),
 ``merged`` (one target cluster holds two reference stocks: ``match`` and ``merged_with``) or ``fragment``
-(one of several target clusters of the same reference stock). ``transform`` is a row-major 4x4 matrix
+(several target clusters are pieces of one reference stock: the largest is ``matched``, the others
+``fragment``). ``transform`` is a row-major 4x4 matrix
 mapping the target stock's absolute coordinates onto the reference, null when unmatched. Stocks are listed
 in row order. Methods: ``global`` (ours: exact order-preserving assignment over the whole row, see
 ``registration.assign``, each assigned element then aligned and confirmed by ICP, see ``registration.icp``) and
@@ -237,12 +238,14 @@ def _result(ref: Side, tgt: Side, elements: list[Element], fits: list[IcpResult]
     for e, fit in zip(elements, fits, strict=True):
         transform = (to_abs @ fit.transform @ from_abs).tolist()
         merged_with = [ref.stocks[r].id for r in e.references[1:]] if e.kind == MERGED else None
+        # a stock in pieces: the largest carries its identity (matched), the others are its fragments
+        whole = max(e.targets, key=lambda k: len(tgt.stocks[k].points))
         for k in e.targets:
             s = tgt.stocks[k]
+            kind = MatchStatus.MATCHED if e.kind == FRAGMENT and k == whole else status.get(e.kind, MatchStatus.MATCHED)
             entries[k] = TargetStock(
                 s.id, _centroid(s), len(s.points), ref.stocks[e.references[0]].id,
-                status.get(e.kind, MatchStatus.MATCHED), transform, round(fit.fitness, 4),
-                round(fit.inlier_rmse, 5), fit.inliers, merged_with,
+                kind, transform, round(fit.fitness, 4), round(fit.inlier_rmse, 5), fit.inliers, merged_with,
             )  # fmt: skip
     used = {r for e in elements for r in e.references}
     return RegistrationResult(

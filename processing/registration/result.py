@@ -23,7 +23,7 @@ class MatchStatus(enum.StrEnum):
     MATCHED = "matched"  # a reference stock of its own
     NEW = "new"  # no reference stock: planted, or outside the reference pass
     MERGED = "merged"  # one target cluster holds two reference stocks: ``match`` and ``merged_with``
-    FRAGMENT = "fragment"  # one of several target clusters of the same reference stock
+    FRAGMENT = "fragment"  # a further piece of a reference stock whose largest piece is ``matched``
     REFERENCE = "reference"  # a reference acquisition, its own map
     UNREGISTERED = "unregistered"  # a target whose row has no reference map yet
 
