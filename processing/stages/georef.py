@@ -24,8 +24,13 @@ the row axis undetermined (tilt errors up to 175 degrees measured). So:
    row is then corrected to the travelled distance, which SfM's scale drift does not follow: the reported
    camera centres here, the dense points in the dense stage (the model keeps its own consistent poses).
 
+A row the mapper split into several models (``sfm/models/<k>``) is joined first (:func:`level_models`):
+each model levelled on its own and placed by the GNSS step to its nearest image already placed; each
+image's ``model`` is then in cameras.json.
+
 Output ``work_dir/georef/``: ``model/`` (the COLMAP model in the local frame), ``cameras.json`` (per image:
-name, registered, centre in the geo CRS and local frame, prior and residual; the transform; the frame).
+name, registered, centre in the geo CRS and local frame, prior and residual, model of a split row; the
+transform; the frame).
 """
 
 from __future__ import annotations

@@ -12,8 +12,13 @@ a local origin, see :mod:`processing.geo`).
 matches it against the previous ones as soon as it arrives, so this work can run while the row is still
 being driven; :func:`run` then only adds the images not yet in the store and maps.
 
-Output ``work_dir/sfm/``: ``database.db``, ``model/`` (COLMAP binary model, local frame), ``frame.json``
-(the local frame: CRS and origin), ``summary.json`` (written last: its presence marks the stage done).
+A row the mapper cannot chain into one model (a missed trigger, a few long steps) keeps every model of at
+least 3 images when there are positions: ``models/<k>`` each as mapped, ``model/`` all of them together
+(joined and levelled model by model in the georef stage).
+
+Output ``work_dir/sfm/``: ``database.db``, ``model/`` (COLMAP binary model, local frame), ``models/`` (a
+split row's), ``frame.json`` (the local frame: CRS and origin), ``summary.json`` (written last: its presence
+marks the stage done; ``models``: the images of each model mapped).
 """
 
 from __future__ import annotations
