@@ -224,9 +224,10 @@ MIN_SILHOUETTE_POINTS = 20
 
 
 def stock_position(points: np.ndarray, foot_z: float, height_m: float, towards: np.ndarray | None,
-                   fit: TrunkFit | None, centroid: np.ndarray) -> StockPosition:
+                   fit: TrunkFit | None, centroid: np.ndarray, radius: float | None = None) -> StockPosition:
     """Where a stock stands: its trunk's axis at ``fit.height_m`` above the foot; without a fit, the axis
-    as the silhouette shows it at the band's middle height (needs ``towards``, the lane); else ``centroid``."""
+    as the silhouette shows it at the band's middle height (needs ``towards``, the lane; ``radius``, measured
+    on the masks, pushes its front back, else half the points' width); else ``centroid``."""
     if fit is not None:
         return StockPosition([float(v) for v in fit.axis_point], "axis", fit.height_m)
     lo, hi = trunk_band(height_m)
@@ -234,23 +235,23 @@ def stock_position(points: np.ndarray, foot_z: float, height_m: float, towards: 
     P = np.asarray(points, float).reshape(-1, 3)
     band = P[(P[:, 2] >= foot_z + lo) & (P[:, 2] <= foot_z + hi)]
     near = band[np.abs(band[:, 2] - foot_z - h) <= SILHOUETTE_SLICE_M]
-    xy = silhouette_axis(near if len(near) >= MIN_SILHOUETTE_POINTS else band, towards)
+    xy = silhouette_axis(near if len(near) >= MIN_SILHOUETTE_POINTS else band, towards, radius)
     if xy is None:
         return StockPosition([float(v) for v in centroid], "centroid", None)
     return StockPosition([float(xy[0]), float(xy[1]), foot_z + h], "silhouette", h)
 
 
-def silhouette_axis(points: np.ndarray, towards: np.ndarray | None) -> np.ndarray | None:
+def silhouette_axis(points: np.ndarray, towards: np.ndarray | None, radius: float | None = None) -> np.ndarray | None:
     """The axis (x, y) of a trunk seen from ``towards`` as the points' outline shows it: the middle of their
-    spread across the line of sight, their front there pushed back by half that spread (a round trunk);
-    None without ``towards`` or with too few points."""
+    spread across the line of sight, their front there pushed back by ``radius`` or half that spread (a round
+    trunk); None without ``towards`` or with too few points."""
     if towards is None or len(points) < MIN_SILHOUETTE_POINTS:
         return None
     v = _unit2(towards)
     w = np.array([-v[1], v[0]])
     s, d = points[:, :2] @ w, points[:, :2] @ v
     s_lo, s_hi = np.percentile(s, [5, 95])
-    r = float(np.clip(0.5 * (s_hi - s_lo), *RADIUS_RANGE_M))
+    r = float(np.clip(0.5 * (s_hi - s_lo) if radius is None else radius, *RADIUS_RANGE_M))
     mid = 0.5 * (s_lo + s_hi)
     front = d[np.abs(s - mid) <= 0.5 * r]
     if len(front) < 3:

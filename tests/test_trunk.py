@@ -146,6 +146,9 @@ def test_position_without_a_cylinder_falls_back_to_the_silhouette_then_the_centr
     assert pos.source == "silhouette" and pos.height_m == pytest.approx(0.19)
     off = np.linalg.norm(np.asarray(pos.xyz[:2]) - [0.3, -0.1])
     assert off < 0.5 * np.linalg.norm(P[:, :2].mean(axis=0) - [0.3, -0.1])  # the outline's middle, pushed back
+    measured = stock_position(P, 0.0, 0.8, LANE, None, P.mean(axis=0), radius=0.045)  # the masks' radius
+    assert measured.source == "silhouette"
+    assert np.linalg.norm(np.asarray(measured.xyz[:2]) - [0.3, -0.1]) < min(off, 0.006)
     high = P + [0.0, 0.0, 1.0]  # no points in the trunk's band
     pos = stock_position(high, 0.0, 0.8, LANE, None, high.mean(axis=0))
     assert pos.source == "centroid" and pos.height_m is None and pos.xyz == pytest.approx(high.mean(axis=0).tolist())

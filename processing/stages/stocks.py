@@ -343,6 +343,8 @@ def _add_trunks(found: list[tuple[StockRecord, np.ndarray]], track_origin: np.nd
         refit = fit_trunk(pts, rec.base[2], rec.height_m, towards=towards, radius=radii[i].radius_m) if i in radii else None
         if refit is not None:
             fit, pos = refit, stock_position(pts, rec.base[2], rec.height_m, towards, refit, np.asarray(rec.centroid))
+        elif i in radii and pos.source == "silhouette":  # no cylinder: the outline, pushed back by the measured radius
+            pos = stock_position(pts, rec.base[2], rec.height_m, towards, None, np.asarray(rec.centroid), radii[i].radius_m)
         if fit is not None:
             rec.diameter_m = round(fit.diameter_m, 4)
             rec.trunk = asdict(fit)
