@@ -278,6 +278,16 @@ def rigid_fit(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, np.ndarray]
     return R, cd - R @ cs
 
 
+def pose_fit(src_R: np.ndarray, src: np.ndarray, dst_R: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(R, t) taking reconstructed cameras onto true ones: R from their attitudes (``*_R``: (N, 3, 3) world
+    to camera; the chordal mean of ``dst_R^T src_R``), t from their centres (N, 3). A row's centres are
+    nearly collinear and leave a centres-only fit (``rigid_fit``) free to roll about the row: on a pass
+    metres off, stocks 1.2 m from the track then land tens of centimetres from where they are."""
+    U, _, Vt = np.linalg.svd(np.einsum("nji,njk->ik", dst_R, src_R))
+    R = U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt
+    return R, (dst - src @ R.T).mean(axis=0)
+
+
 def similarity_fit(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
     """(s, R, t) minimising |s R src + t - dst| (Umeyama)."""
     ms, md = src.mean(axis=0), dst.mean(axis=0)

@@ -397,3 +397,27 @@ def test_stocks_of_the_row_behind_are_dropped() -> None:
     assert len(recs) == 2 and row["clusters_of_other_rows"] == 1
     recs, _, _, _, ids = stocks.make_stocks(far, row_plane=plane)
     assert recs == [] and not ids.any()
+
+
+def test_pose_fit_holds_the_roll_that_collinear_centres_leave_free() -> None:
+    """Cameras on a straight track, reconstructed with a 2 cm bow (as a metre-grade GNSS bends a model) and
+    moved by a known rigid transform: the centres alone (Kabsch) roll the fit about the track to follow the
+    bow; the attitudes hold it."""
+    from scipy.spatial.transform import Rotation
+
+    from processing import recon_eval as E
+
+    rng = np.random.default_rng(4)
+    true_c = np.column_stack([np.linspace(0, 10, 21), rng.normal(0, 0.002, 21), 1.0 + rng.normal(0, 0.002, 21)])
+    true_R = Rotation.from_euler("xyz", rng.normal(0, 1.0, (21, 3)), degrees=True).as_matrix() @ _rot("x", -90.0)
+    Q = Rotation.from_rotvec([0.2, 0.01, 0.05]).as_matrix()  # mostly a roll about the track (x)
+    t = np.array([3.0, -2.0, 0.5])
+    bow = 0.02 * np.sin(np.linspace(0, np.pi, 21))[:, None] * np.array([0.0, 0.6, 0.8])
+    centres = (true_c - t) @ Q + bow  # the reconstruction: Q^T (x - t), bent
+    attitudes = true_R @ Q  # x_cam = R (x - c) in both frames
+    stock = np.array([5.0, 1.2, 0.3])  # 1.2 m off the track, in the truth's frame
+    R, tt = E.pose_fit(attitudes, centres, true_R, true_c)
+    assert np.degrees(np.arccos(np.clip((np.trace(R @ Q.T) - 1) / 2, -1, 1))) < 1e-6
+    assert np.linalg.norm(R @ ((stock - t) @ Q) + tt - stock) < 0.015  # the bow's mean, no more
+    Rk, tk = E.rigid_fit(centres, true_c)
+    assert np.linalg.norm(Rk @ ((stock - t) @ Q) + tk - stock) > 0.05

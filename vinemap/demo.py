@@ -526,15 +526,21 @@ def _seen(sc: Any, stocks: list, records: dict[str, dict[str, Any]]) -> dict[int
 
 
 def _tie(out: Path, uuid: str, stocks: list, centroids: Any, records: dict[str, dict[str, Any]]) -> dict[int, int]:
-    """Stock index of a pass -> truth stock id: its centroids moved by the rigid fit of the pass's camera
-    centres onto the true ones, then matched one-to-one to the truth's visible centroids (within 25 cm)."""
+    """Stock index of a pass -> truth stock id: its centroids moved by the rigid fit of the pass's cameras
+    (attitudes and centres, ``recon_eval.pose_fit``) onto the true ones, then matched one-to-one to the
+    truth's visible centroids (within 25 cm)."""
     from processing import recon_eval as ev
+
+    import pycolmap
 
     work = out / "work" / uuid
     cams = json.loads((work / "georef" / "cameras.json").read_text())["cameras"]
-    pairs = [(c["center"], records[c["name"]]["center"]) for c in cams if c.get("center") and c["name"] in records]
-    src, dst = (np.array(x, float) for x in zip(*pairs, strict=True))
-    R, t = ev.rigid_fit(src, dst)
+    model = pycolmap.Reconstruction(str(work / "georef" / "model"))
+    attitude = {im.name: im.cam_from_world().rotation.matrix() for im in model.images.values() if im.has_pose}
+    pairs = [(c["center"], records[c["name"]]["center"], attitude[c["name"]], records[c["name"]]["R_world_to_cam"])
+             for c in cams if c.get("center") and c["name"] in records and c["name"] in attitude]  # fmt: skip
+    src, dst, src_R, dst_R = (np.array(x, float) for x in zip(*pairs, strict=True))
+    R, t = ev.pose_fit(src_R, src, dst_R, dst)
     stocks_json = json.loads((work / "stocks" / "stocks.json").read_text())
     preds = []
     for s in stocks_json["stocks"]:
