@@ -529,9 +529,9 @@ def _tie(out: Path, uuid: str, stocks: list, centroids: Any, records: dict[str, 
     """Stock index of a pass -> truth stock id: its centroids moved by the rigid fit of the pass's cameras
     (attitudes and centres, ``recon_eval.pose_fit``) onto the true ones, then matched one-to-one to the
     truth's visible centroids (within 25 cm)."""
-    from processing import recon_eval as ev
-
     import pycolmap
+
+    from processing import recon_eval as ev
 
     work = out / "work" / uuid
     cams = json.loads((work / "georef" / "cameras.json").read_text())["cameras"]
