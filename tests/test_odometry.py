@@ -61,3 +61,25 @@ def test_the_warp_travels_as_json() -> None:
     assert moved[8] - moved[3] == pytest.approx(0.1, abs=0.01)  # the long step is now in the positions
     above = truth + np.array([0.2, -0.1, 0.6])
     assert np.abs(again.undo(again.apply(above)) - above).max() < 1e-5  # the reflectance stage goes back
+
+
+def test_rtk_positions_set_the_spacing_a_model_drifted_from() -> None:
+    """A model whose cameras drift +-4 cm along the row from RTK positions good to 1 cm (as measured on a
+    demo's reference pass): the prior warp puts them back to about a centimetre (its 1 m smoothing)."""
+    from processing.stages.georef import Prior, Similarity, prior_warp
+
+    rng = np.random.default_rng(7)
+    n = 31
+    along = np.linspace(0.0, 15.0, n)
+    direction = np.array([0.9, 0.43, 0.0]) / np.linalg.norm([0.9, 0.43, 0.0])
+    truth = along[:, None] * direction + [0.0, 0.0, 1.0]
+    drift = 0.04 * np.sin(2 * np.pi * along / 7.0)  # metres along the row
+    model = truth + drift[:, None] * direction
+    names = [f"IMG_{k:04d}.JPG" for k in range(n)]
+    priors = {nm: Prior(tuple(p + rng.normal(0, 0.01, 3) * [1, 1, 0]), 0.02, 0.03) for nm, p in zip(names, truth, strict=True)}
+    warp = prior_warp(names, dict(zip(names, model, strict=True)), priors, Similarity(1.0, np.eye(3), np.zeros(3)))
+    assert warp is not None
+    before = np.abs((model - truth) @ direction)
+    after = np.abs((warp.apply(model) - truth) @ direction)
+    assert before.max() > 0.035 and np.median(after) < 0.4 * np.median(before) and after.max() < 0.025
+    assert prior_warp(names[:2], dict(zip(names, model, strict=True)), priors, Similarity(1.0, np.eye(3), np.zeros(3))) is None

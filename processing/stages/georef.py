@@ -23,6 +23,8 @@ the row axis undetermined (tilt errors up to 175 degrees measured). So:
 4. *Odometry* (``processing.odometry``): where the positions are metre-grade, the images' spacing along the
    row is then corrected to the travelled distance, which SfM's scale drift does not follow: the reported
    camera centres here, the dense points in the dense stage (the model keeps its own consistent poses).
+   Where they are RTK-tight (``PRIOR_WARP_MAX_SIGMA_M``), the positions themselves set that spacing
+   (:func:`prior_warp`; ``fit.prior_warp``): the bundle adjustment left a model drifting +-4 cm along them.
 
 A row the mapper split into several models (``sfm/models/<k>``) is joined first (:func:`level_models`):
 each model levelled on its own and placed by the GNSS step to its nearest image already placed; each
@@ -59,6 +61,7 @@ HUBER_K = 3.0  # position residuals beyond this many sigmas are down-weighted
 STANDSTILL_MPS = 0.05  # a speed below this is the noise of a standing receiver: counted as 0
 TRAVEL_REL_SIGMA = 0.003  # relative accuracy assumed for the distance integrated from GNSS speed
 ODOMETRY_MIN_SIGMA_M = 0.10  # camera priors looser than this cannot hold the images' spacing: odometry does
+PRIOR_WARP_MAX_SIGMA_M = 0.03  # priors this tight (RTK) set the images' spacing along the row themselves
 
 
 class GeorefError(StageError):
@@ -458,6 +461,23 @@ def _opencv_dist(cam: Any) -> np.ndarray:
     return np.zeros(4)
 
 
+def prior_warp(names: list[str], centres: dict[str, np.ndarray], priors: dict[str, Prior], sim: Similarity) -> AlongTrackWarp | None:
+    """The images' spacing along the row set to their positions' where these are RTK-tight: the bundle
+    adjustment weighs one position against hundreds of reprojections, and a model's along-row drift of
+    +-4 cm over a few metres (measured on a demo's reference pass, whose positions were 1 cm from the truth)
+    stays after the similarity fit. ``names`` in driving order; None where too few or not forward."""
+    order = [n for n in names if n in centres and n in priors]
+    if len(order) < 3:
+        return None
+    P = np.array([priors[n].position for n in order], float)
+    xy = P[:, :2] - P[:, :2].mean(axis=0)
+    u = np.linalg.svd(xy, full_matrices=False)[2][0]
+    d = np.array([u[0], u[1], 0.0])
+    if (P[-1] - P[0]) @ d < 0:
+        d = -d
+    return along_track_warp(sim.apply(np.array([centres[n] for n in order])), np.diff(P @ d))
+
+
 def travel_of(ctx: StageContext, rec: Any, summary: dict[str, Any]) -> Travel | None:
     """The registered cameras' path and the distance it covered: from the captures' ``distance_m`` (the
     daemon's odometry from GNSS speed) where captures.json has it, else from the speeds in gnss.nmea
@@ -548,11 +568,15 @@ def run(ctx: StageContext) -> Path:
         travel = travel_of(ctx, rec, summary)
         sim, fit_info = fit_levelled(obs, up, level_sigma_deg=sigma, travel=travel)
         georeferenced = True
-        loose = np.median([o.sigma_h for o in obs if o.kind == "camera"] or [0.0]) > ODOMETRY_MIN_SIGMA_M
-        if travel is not None and travel.per_step_m is not None and loose:
+        sigma_h = float(np.median([o.sigma_h for o in obs if o.kind == "camera"] or [np.inf]))
+        if travel is not None and travel.per_step_m is not None and sigma_h > ODOMETRY_MIN_SIGMA_M:
             warp = along_track_warp(sim.apply(travel.centres), travel.per_step_m)
             if warp is not None:
                 fit_info["odometry_warp"] = warp.summary()
+        elif sigma_h <= PRIOR_WARP_MAX_SIGMA_M:
+            warp = prior_warp(summary.get("registered_names", []), centres, priors, sim)
+            if warp is not None:
+                fit_info["prior_warp"] = warp.summary()
     else:  # no positions: levelled only, model units
         logger.warning("georef: fewer than 2 positioned images; the model is levelled but not georeferenced")
         sim = Similarity(1.0, rotation_to_z(up), np.zeros(3))
