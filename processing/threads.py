@@ -24,6 +24,7 @@ _GETTERS = ("scipy_openblas_get_num_threads64_", "openblas_get_num_threads64_", 
 
 def _openblas_libs() -> list[ctypes.CDLL]:
     import numpy  # noqa: F401 - loads its BLAS
+    import scipy.linalg  # noqa: F401 - and scipy its own: a library loaded after the limit is set has all its threads
 
     paths: list[str] = []
     try:

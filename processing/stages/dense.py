@@ -545,8 +545,9 @@ def run(ctx: StageContext) -> Path:
     masks = resolve_masks(ctx)
     long_side = int(getattr(ctx.settings, "dense_image_size", 800))
     views = make_views(rec, names, long_side)
-    motion = row_motion(ctx.acq_dir / "captures.json", ctx.images(), views, rec) if getattr(
-        ctx.settings, "rolling_shutter", True) else None
+    with limit_blas(1):  # many small least squares: BLAS threads only spin (measured 54 -> 7 CPU s, 62 images)
+        motion = row_motion(ctx.acq_dir / "captures.json", ctx.images(), views, rec) if getattr(
+            ctx.settings, "rolling_shutter", True) else None
     model_of = {c["name"]: c.get("model", 0) for c in cams["cameras"]}
     breaks = {k for k in range(len(names) - 1) if model_of[names[k]] != model_of[names[k + 1]]}
     res = densify(views, ctx.images(), masks, threads=int(getattr(ctx.settings, "threads", 2)), progress=ctx.report,
