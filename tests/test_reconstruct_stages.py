@@ -421,3 +421,16 @@ def test_pose_fit_holds_the_roll_that_collinear_centres_leave_free() -> None:
     assert np.linalg.norm(R @ ((stock - t) @ Q) + tt - stock) < 0.015  # the bow's mean, no more
     Rk, tk = E.rigid_fit(centres, true_c)
     assert np.linalg.norm(Rk @ ((stock - t) @ Q) + tk - stock) > 0.05
+
+
+def test_limit_blas_holds_numpy_and_scipy_blas() -> None:
+    """Both OpenBLAS copies (numpy's and scipy's own, which loads later) run one thread inside the block and
+    get their count back after it: the rolling-shutter refinement spent 52 CPU s spinning scipy's threads."""
+    from processing import threads
+
+    libs = threads._openblas_libs()
+    assert any("/scipy.libs/" in lib._name for lib in libs)  # scipy wheel's own copy
+    before = [threads._call(lib, threads._GETTERS) for lib in libs]
+    with threads.limit_blas(1):
+        assert [threads._call(lib, threads._GETTERS) for lib in libs] == [1] * len(libs)
+    assert [threads._call(lib, threads._GETTERS) for lib in libs] == before
