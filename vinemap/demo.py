@@ -82,6 +82,9 @@ def run(opts: DemoOptions, say: Say = print) -> DemoResult:
     say(f"synthetic vineyard: {len(world.stocks)} stocks in {len(world.rows)} rows of {opts.length_m:.0f} m -> {out / 'sim'}")
     token = secrets.token_urlsafe(24)
     render_s, live_s = _capture_seconds(ref_world, opts)
+    handler = signal.getsignal(signal.SIGTERM)
+    if callable(handler):  # pycolmap's logging (glog) took SIGTERM over on its first use: give it back
+        signal.signal(signal.SIGTERM, handler)
     result.seconds["setup"] = time.monotonic() - t0
     say(f"a capture takes {render_s:.1f} s to render at {opts.width}x{opts.height} and {live_s:.1f} s to process live")
 
