@@ -227,6 +227,11 @@ def test_a_row_split_in_two_models_is_joined(small_pass: Path, tmp_path: Path, m
     result = process_acquisition(small_pass, work, masks=small_pass / "masks")
     summary = json.loads((work / "sfm" / "summary.json").read_text())
     assert summary["registered"] == 12 and summary["models"] == [6, 6]
+    parts = sfm.read_models(work / "sfm")
+    # the mapper may pose an image in two models: it keeps the first one's pose, and a model with nothing new goes
+    twice = sfm.join_models([parts[0], parts[0]])
+    assert twice.num_reg_images() == parts[0].num_reg_images() and twice.num_points3D() == parts[0].num_points3D()
+    assert len(sfm.distinct_models([parts[0], parts[0], parts[1]])) == 2
     truth = {c["name"]: c for c in json.loads((small_pass / "truth.json").read_text())["cameras"]}
     model = pycolmap.Reconstruction(str(work / "georef" / "model"))
     frame = sfm.read_frame(work / "sfm")

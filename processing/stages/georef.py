@@ -194,7 +194,8 @@ def level_models(parts: list[Any], images_dir: Path, method: str = "auto", prior
             step = np.array(priors[ni].position) - np.array(priors[nj].position)
             shift = other + step - part.image(i).projection_center()
             part.transform(pycolmap.Sim3d(1.0, pycolmap.Rotation3d(np.eye(3)), shift))
-        joined.update({part.image(i).name: (i, part) for i in part.reg_image_ids()})
+        for i in part.reg_image_ids():
+            joined.setdefault(part.image(i).name, (i, part))
         info["roll_deg"].append(round(math.degrees(theta), 3))
         info["shift_m"].append([round(float(v), 4) for v in shift])
     logger.info("georef: %d models joined: %s", len(parts), info)
@@ -593,7 +594,10 @@ def run(ctx: StageContext) -> Path:
     names += [n for n in centres if n not in names]
     cams = [_camera_entry(n, centres, sim, warp, frame if georeferenced else None, priors) for n in names]
     if len(parts) > 1:  # which model of a split row each image is in (the dense stage pairs within one)
-        model_of = {part.image(i).name: k for k, part in enumerate(parts) for i in part.reg_image_ids()}
+        model_of: dict[str, int] = {}
+        for k, part in enumerate(parts):  # an image two models posed keeps the first's pose
+            for i in part.reg_image_ids():
+                model_of.setdefault(part.image(i).name, k)
         for c in cams:
             if c["name"] in model_of:
                 c["model"] = model_of[c["name"]]

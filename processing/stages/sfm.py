@@ -510,7 +510,8 @@ def map_database(db_path: Path, images_dir: Path, out_dir: Path, *, fixed_camera
     if not use_priors:  # no common frame to join them in
         logger.warning("row split into %d models (%s images) and no positions to join them: keeping the largest", len(models), sizes)
         return models[:1], sizes
-    logger.warning("row split into %d models (%s images): joined through their positions", len(models), sizes)
+    models = distinct_models(models)
+    logger.warning("row split into %d models (%s images; %d kept): joined through their positions", len(sizes), sizes, len(models))
     return models, sizes
 
 
@@ -529,10 +530,15 @@ def join_models(models: list[Any]) -> Any:
 
 
 def _add_model(base: Any, m: Any) -> None:
-    """Frames, images and points of ``m`` added to ``base`` (one database: ids do not collide)."""
+    """Frames, images and points of ``m`` added to ``base`` (one database: ids do not collide). Frames
+    ``base`` has already (the mapper may pose an image in two models) keep ``base``'s pose, and ``m``'s
+    points lose their observations in them."""
     import pycolmap
 
+    added = set()
     for fid in m.reg_frame_ids():
+        if base.exists_frame(fid):
+            continue
         f = m.frame(fid)
         frame = pycolmap.Frame()
         frame.frame_id = fid
@@ -547,9 +553,26 @@ def _add_model(base: Any, m: Any) -> None:
             new = pycolmap.Image(name=img.name, points2D=points, camera_id=img.camera_id, image_id=img.image_id)
             new.frame_id = fid
             base.add_image(new)
+            added.add(img.image_id)
         base.register_frame(fid)
     for p in m.points3D.values():
-        base.add_point3D(p.xyz, p.track, p.color)
+        track = pycolmap.Track()
+        for el in p.track.elements:
+            if el.image_id in added:
+                track.add_element(el.image_id, el.point2D_idx)
+        if track.length() >= 2:
+            base.add_point3D(p.xyz, track, p.color)
+
+
+def distinct_models(models: list[Any], min_new: int = 3) -> list[Any]:
+    """The models (largest first) that pose at least ``min_new`` images no larger one poses."""
+    kept, seen = [], set()
+    for m in models:
+        new = set(m.reg_image_ids()) - seen
+        if not kept or len(new) >= min_new:
+            kept.append(m)
+            seen |= new
+    return kept
 
 
 def run(ctx: StageContext) -> Path:
