@@ -566,7 +566,8 @@ def _add_model(base: Any, m: Any) -> None:
 
 def distinct_models(models: list[Any], min_new: int = 3) -> list[Any]:
     """The models (largest first) that pose at least ``min_new`` images no larger one poses."""
-    kept, seen = [], set()
+    kept: list[Any] = []
+    seen: set[int] = set()
     for m in models:
         new = set(m.reg_image_ids()) - seen
         if not kept or len(new) >= min_new:
