@@ -36,7 +36,7 @@ READOUT_S = 0.0475
 def truth_of(acq: Path, readout: float) -> tuple[Any, list[int]]:
     """The pass's truth centroids (surfaces seen in >= 2 images, each row through its own pose)."""
     from processing import recon_eval as E
-    from sim.acquire import plan_pass, row_exposures
+    from sim.acquire import plan_pass, row_pose_arrays
 
     truth = json.loads((acq / "truth.json").read_text())
     camera = json.loads((acq / "camera.json").read_text())
@@ -51,8 +51,7 @@ def truth_of(acq: Path, readout: float) -> tuple[Any, list[int]]:
         plan = plan_pass(acq / "world.json", truth["row"], truth["kind"], truth["seed"], width=camera["width"],
                          height=camera["height"])
         for c in cams:
-            poses = row_exposures(plan.drive, float(c["t_s"]), readout, int(camera["height"]))
-            c["row_poses"] = (np.array([p.center for p in poses]), np.array([p.R_world_to_cam for p in poses]))
+            c["row_poses"] = row_pose_arrays(plan.drive, float(c["t_s"]), readout, int(camera["height"]))
     seen = E.seen_surfaces([s for s in row if s.id in ids], {"cameras": cams}, camera, acq / "ids")
     centres = np.array([c["center"] for c in cams])
     return E.truth_centroids(row, E.lane_direction(row, centres), seen=seen), ids

@@ -69,6 +69,14 @@ def warp_of(cameras: dict[str, Any]) -> AlongTrackWarp | None:
     return AlongTrackWarp.from_json(doc) if doc else None
 
 
+def track_direction(points: np.ndarray) -> np.ndarray:
+    """The horizontal unit vector along a track of ``points`` (N, 3) in driving order, first to last."""
+    xy = points[:, :2] - points[:, :2].mean(axis=0)
+    u = np.linalg.svd(xy, full_matrices=False)[2][0]
+    d = np.array([u[0], u[1], 0.0])
+    return -d if (points[-1] - points[0]) @ d < 0 else d
+
+
 def along_track_warp(centres: np.ndarray, travelled: np.ndarray, *, smooth_m: float = SMOOTH_M) -> AlongTrackWarp | None:
     """``centres`` (N, 3) georeferenced camera centres in capture order; ``travelled`` (N - 1,) metres per
     step from the odometry, NaN where unknown (that step keeps the model's own length). None when the
@@ -78,11 +86,7 @@ def along_track_warp(centres: np.ndarray, travelled: np.ndarray, *, smooth_m: fl
     steps = np.asarray(travelled, float).reshape(-1)
     if len(C) < MIN_CAMERAS or len(steps) != len(C) - 1:
         return None
-    xy = C[:, :2] - C[:, :2].mean(axis=0)
-    u = np.linalg.svd(xy, full_matrices=False)[2][0]
-    d = np.array([u[0], u[1], 0.0])
-    if (C[-1] - C[0]) @ d < 0:
-        d = -d
+    d = track_direction(C)
     s = (C - C[0]) @ d
     ds = np.diff(s)
     if np.any(ds <= 0):

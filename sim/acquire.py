@@ -278,6 +278,13 @@ def row_exposures(drive: Any, t_s: float, readout_s: float, height: int) -> list
     return [Pose(*drive.pose(t_s + (v / (height - 1) - 0.5) * readout_s)) for v in range(height)]
 
 
+def row_pose_arrays(drive: Any, t_s: float, readout_s: float, height: int) -> tuple[np.ndarray, np.ndarray]:
+    """``row_exposures`` as (centres (H, 3), R_world_to_cam (H, 3, 3)): a truth camera's ``row_poses``, as
+    ``processing.recon_eval.seen_surfaces`` reads them."""
+    poses = row_exposures(drive, t_s, readout_s, height)
+    return np.array([p.center for p in poses]), np.array([p.R_world_to_cam for p in poses])
+
+
 class LiveSource:
     """An ``image_source`` for ``sim.sequoia.VirtualSequoia``: renders the pose at the time asked.
 

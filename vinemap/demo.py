@@ -513,7 +513,7 @@ def _seen(sc: Any, stocks: list, records: dict[str, dict[str, Any]]) -> dict[int
     """Per truth stock, its surface seen in >= 2 of the pass's images (the renderer's id buffers), so a
     stock is judged by the part of it the pass could reconstruct, as ``bench/reconstruct.py`` does."""
     from processing import recon_eval as ev
-    from sim.acquire import row_exposures
+    from sim.acquire import row_pose_arrays
 
     cams = [{"name": r["ids"].removesuffix(".png"), "center": r["center"], "R_world_to_cam": r["R_world_to_cam"],
              "t_s": r["t_s"]} for r in records.values() if r.get("ids")]  # fmt: skip
@@ -523,8 +523,7 @@ def _seen(sc: Any, stocks: list, records: dict[str, dict[str, Any]]) -> dict[int
     plan = sc.plan()
     if plan.options.rolling_shutter_s > 0:  # the ids were read row by row: each row from its own pose
         for c in cams:
-            poses = row_exposures(plan.drive, float(c["t_s"]), plan.options.rolling_shutter_s, int(intrinsics["height"]))
-            c["row_poses"] = (np.array([p.center for p in poses]), np.array([p.R_world_to_cam for p in poses]))
+            c["row_poses"] = row_pose_arrays(plan.drive, float(c["t_s"]), plan.options.rolling_shutter_s, int(intrinsics["height"]))
     return ev.seen_surfaces(stocks, {"cameras": cams}, intrinsics, sc.truth_path)
 
 

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import os
-import sqlite3
 import subprocess
 import sys
 from pathlib import Path
@@ -31,10 +30,7 @@ def reprocess(demo: Path, scratch: Path, *, first: str = "detect", update: dict[
     from vinemap import config
     from vinemap import demo as demo_mod
 
-    db = sqlite3.connect(demo / "logbook.sqlite")
-    uuids = {r: db.execute("SELECT uuid FROM acquisitions WHERE role=?", (r,)).fetchone()[0]
-             for r in ("reference", "target")}  # fmt: skip
-    db.close()
+    uuids = demo_mod.acquisitions_by_role(demo)
     os.environ["VINEMAP_CONFIG"] = str(demo / "vinemap.toml")
     base = config.load().processing
     settings = type(base).model_validate({**base.model_dump(), **(update or {})})  # values as a config file gives them

@@ -82,9 +82,7 @@ def first_captures(acq: Path, n: int | None) -> Path:
 def row_pose_cameras(acq: Path) -> list[dict] | None:
     """A rendered pass's truth cameras, each with the pose of every image row (``row_poses``) where its RGB
     has a rolling shutter, for ``recon_eval.pass_truth`` / ``seen_surfaces``; None for a global shutter."""
-    import numpy as np
-
-    from sim.acquire import plan_pass, row_exposures
+    from sim.acquire import plan_pass, row_pose_arrays
 
     truth = json.loads((acq / "truth.json").read_text())
     camera = json.loads((acq / "camera.json").read_text())
@@ -92,8 +90,5 @@ def row_pose_cameras(acq: Path) -> list[dict] | None:
         return None
     plan = plan_pass(acq / truth.get("world", "world.json"), truth["row"], truth["kind"], truth["seed"], width=camera["width"],
                      height=camera["height"])
-    cams = []
-    for c in truth["cameras"]:
-        poses = row_exposures(plan.drive, float(c["t_s"]), float(c["readout_s"]), int(camera["height"]))
-        cams.append({**c, "row_poses": (np.array([q.center for q in poses]), np.array([q.R_world_to_cam for q in poses]))})
-    return cams
+    return [{**c, "row_poses": row_pose_arrays(plan.drive, float(c["t_s"]), float(c["readout_s"]), int(camera["height"]))}
+            for c in truth["cameras"]]  # fmt: skip

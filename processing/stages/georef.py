@@ -51,7 +51,7 @@ import numpy as np
 
 from processing.context import MissingInput, StageContext, StageError
 from processing.geo import GcpFile, LocalFrame, read_gcp, read_geo, transform, working_crs
-from processing.odometry import AlongTrackWarp, along_track_warp
+from processing.odometry import AlongTrackWarp, along_track_warp, track_direction
 from processing.stages.sfm import Prior, join_models, priors_from_geo, read_frame, read_models, resolve_geo
 
 logger = logging.getLogger(__name__)
@@ -471,12 +471,7 @@ def prior_warp(names: list[str], centres: dict[str, np.ndarray], priors: dict[st
     if len(order) < 3:
         return None
     P = np.array([priors[n].position for n in order], float)
-    xy = P[:, :2] - P[:, :2].mean(axis=0)
-    u = np.linalg.svd(xy, full_matrices=False)[2][0]
-    d = np.array([u[0], u[1], 0.0])
-    if (P[-1] - P[0]) @ d < 0:
-        d = -d
-    return along_track_warp(sim.apply(np.array([centres[n] for n in order])), np.diff(P @ d))
+    return along_track_warp(sim.apply(np.array([centres[n] for n in order])), np.diff(P @ track_direction(P)))
 
 
 def travel_of(ctx: StageContext, rec: Any, summary: dict[str, Any]) -> Travel | None:
