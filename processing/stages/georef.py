@@ -40,7 +40,6 @@ from __future__ import annotations
 import json
 import logging
 import math
-import re
 import shutil
 import time
 from dataclasses import dataclass, replace
@@ -49,10 +48,12 @@ from typing import Any
 
 import numpy as np
 
+from processing.camera_angles import up_in_camera
 from processing.context import MissingInput, StageContext, StageError
 from processing.geo import GcpFile, LocalFrame, read_gcp, read_geo, transform, working_crs
 from processing.odometry import AlongTrackWarp, along_track_warp, track_direction
 from processing.stages.sfm import Prior, join_models, priors_from_geo, read_frame, read_models, resolve_geo
+from processing.twist import Twist, detwist, imu_twist
 
 logger = logging.getLogger(__name__)
 
@@ -103,37 +104,15 @@ def mount_up(rec: Any) -> np.ndarray:
     return u / np.linalg.norm(u)
 
 
-_XMP_ANGLE = {k: (re.compile(rf'Camera:{k}="([-+0-9.eE]+)"'.encode()), re.compile(rf"<Camera:{k}>([-+0-9.eE]+)</Camera:{k}>".encode())) for k in ("Pitch", "Roll")}
-
-
-def camera_angles(path: Path) -> tuple[float, float] | None:
-    """(pitch, roll) degrees from an image's XMP ``Camera:`` tags, or None: pitch of the optical axis above
-    the horizon, roll about it (0 when the image x axis is level)."""
-    try:
-        with open(path, "rb") as fh:
-            head = fh.read(256 * 1024)
-    except OSError:
-        return None
-    out = []
-    for key in ("Pitch", "Roll"):
-        m = _XMP_ANGLE[key][0].search(head) or _XMP_ANGLE[key][1].search(head)
-        if m is None:
-            return None
-        out.append(float(m.group(1)))
-    return out[0], out[1]
-
-
 def imu_up(rec: Any, images_dir: Path) -> tuple[np.ndarray, int] | None:
-    """Up of the model from the cameras' angle values: per image, the up vector in the camera frame
-    (``(-sin roll, -cos, sin pitch)``), taken to the model frame by its pose, averaged."""
+    """Up of the model from the cameras' angle values: per image, the up in the camera frame
+    (``camera_angles.up_in_camera``), taken to the model frame by its pose, averaged."""
     ups = []
     for i in rec.reg_image_ids():
         im = rec.image(i)
-        ang = camera_angles(Path(images_dir) / im.name)
-        if ang is None:
+        u_cam = up_in_camera(Path(images_dir) / im.name)
+        if u_cam is None:
             continue
-        sp, sr = math.sin(math.radians(ang[0])), math.sin(math.radians(ang[1]))
-        u_cam = np.array([-sr, -math.sqrt(max(0.0, 1.0 - sp * sp - sr * sr)), sp])
         R = np.asarray(im.cam_from_world().rotation.matrix(), float)
         ups.append(R.T @ u_cam)
     if len(ups) < 3:
@@ -579,6 +558,12 @@ def run(ctx: StageContext) -> Path:
         fit_info = {"observations": {"camera": len(obs)}}
         georeferenced = False
     rec.transform(pycolmap.Sim3d(sim.scale, pycolmap.Rotation3d(sim.R), sim.t))
+    twist = None
+    if georeferenced and level_info["method"] == "imu" and getattr(ctx.settings, "untwist", True):
+        twist = imu_twist(rec, ctx.images())
+        if twist is not None:
+            detwist(rec, twist)
+            fit_info["twist"] = twist.summary()
     tmp = out / "model.part"
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
@@ -587,7 +572,7 @@ def run(ctx: StageContext) -> Path:
     tmp.rename(out / "model")
     names = summary.get("registered_names", []) + summary.get("unregistered_names", [])
     names += [n for n in centres if n not in names]
-    cams = [_camera_entry(n, centres, sim, warp, frame if georeferenced else None, priors) for n in names]
+    cams = [_camera_entry(n, centres, sim, warp, twist, frame if georeferenced else None, priors) for n in names]
     if len(parts) > 1:  # which model of a split row each image is in (the dense stage pairs within one)
         model_of: dict[str, int] = {}
         for k, part in enumerate(parts):  # an image two models posed keeps the first's pose
@@ -617,11 +602,13 @@ def run(ctx: StageContext) -> Path:
 
 
 def _camera_entry(name: str, centres: dict[str, np.ndarray], sim: Similarity, warp: AlongTrackWarp | None,
-                  frame: LocalFrame | None, priors: dict[str, Prior]) -> dict[str, Any]:
+                  twist: Twist | None, frame: LocalFrame | None, priors: dict[str, Prior]) -> dict[str, Any]:
     """One image of cameras.json: its centre in the local frame (and the geo CRS when georeferenced)."""
     entry: dict[str, Any] = {"name": name, "registered": name in centres}
     if name in centres:
-        local = sim.apply(centres[name])[0] if warp is None else warp.apply(sim.apply(centres[name]))[0]
+        local = sim.apply(centres[name])
+        local = twist.apply(local) if twist is not None else local
+        local = (warp.apply(local) if warp is not None else local)[0]
         entry["center_local"] = local.tolist()
         if frame is not None:
             entry["center"] = frame.to_world(local)[0].tolist()

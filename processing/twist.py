@@ -1,0 +1,141 @@
+"""The model's twist about the row, taken out by the camera's own angle values.
+
+A row's images are a strip: SfM holds each image's attitude to its neighbours', and a slow turn of the whole
+strip about its own length costs the bundle adjustment almost nothing, while nearly collinear positions
+cannot see it. Measured on the 30 m bench row (seed 7, 62 images): the georeferenced model turned -0.3
+degrees about the row at its start and +1.0 at its end, which lifts and drops stocks 1.5 m away by -4.7 to
++2.3 cm. The levelling (``georef.level``) corrects the mean roll only.
+
+Each image's ``Camera:Pitch``/``Camera:Roll`` (the Sequoia's IMU) gives the true up in that camera's frame;
+taken to the model by the image's pose, its angle about the row's direction from the model's z is the
+twist there. Those angles, smoothed along the row over ``SMOOTH_M`` (the IMU's own noise, the tractor's
+sway), turn each camera, and each sparse point, about the camera track by the twist at its place along
+the row. Neighbouring images keep their relative poses within a few thousandths of a degree.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+logger = logging.getLogger(__name__)
+
+SMOOTH_M = 4.0  # Gaussian sigma along the row of the twist's smoothing
+MIN_IMAGES = 6
+MAX_TWIST_DEG = 10.0  # a twist beyond this is a wrong angle tag or a wrong model: not applied
+
+
+@dataclass
+class Twist:
+    origin: np.ndarray  # a point of the track line (local frame)
+    direction: np.ndarray  # horizontal unit vector along the row
+    knots_s: np.ndarray  # metres along the row
+    knots_rad: np.ndarray  # the turn about ``direction`` that takes the model's up to the true one there
+
+    def angle(self, s: np.ndarray) -> np.ndarray:
+        return np.interp(s, self.knots_s, self.knots_rad)
+
+    def rotations(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(N, 3, 3) rotations and (N, 3) pivots of points ``X`` (N, 3): X' = R (X - p) + p."""
+        s = (X - self.origin) @ self.direction
+        th = self.angle(s)
+        k = self.direction
+        K = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+        R = (
+            np.eye(3)[None]
+            + np.sin(th)[:, None, None] * K[None]
+            + (1.0 - np.cos(th))[:, None, None] * (K @ K)[None]
+        )
+        pivots = self.origin + np.outer(s, self.direction)
+        pivots[:, 2] = self.origin[2]
+        return R, pivots
+
+    def apply(self, X: np.ndarray) -> np.ndarray:
+        X = np.asarray(X, float).reshape(-1, 3)
+        R, p = self.rotations(X)
+        return np.einsum("nij,nj->ni", R, X - p) + p
+
+    def summary(self) -> dict[str, Any]:
+        deg = np.degrees(self.knots_rad)
+        return {
+            "min_deg": round(float(deg.min()), 3),
+            "max_deg": round(float(deg.max()), 3),
+            "span_deg": round(float(deg.max() - deg.min()), 3),
+            "smooth_m": SMOOTH_M,
+            "images": len(deg),
+        }
+
+
+def imu_twist(rec: Any, images_dir: Path, direction: np.ndarray | None = None) -> Twist | None:
+    """The twist of a levelled, georeferenced model (z up) from its images' angle values; None without
+    enough of them or where it exceeds ``MAX_TWIST_DEG``."""
+    from processing.camera_angles import up_in_camera
+    from processing.odometry import track_direction
+
+    centres, ups = [], []
+    for i in sorted(rec.reg_image_ids()):
+        im = rec.image(i)
+        u_cam = up_in_camera(Path(images_dir) / im.name)
+        if u_cam is None:
+            continue
+        centres.append(np.asarray(im.projection_center(), float))
+        ups.append(np.asarray(im.cam_from_world().rotation.matrix(), float).T @ u_cam)
+    if len(ups) < MIN_IMAGES:
+        return None
+    C, U = np.array(centres), np.array(ups)
+    d = track_direction(C) if direction is None else np.asarray(direction, float)
+    origin = C.mean(axis=0)
+    s = (C - origin) @ d
+    a = U - np.outer(U @ d, d)  # the true up across the row, in the model
+    z = np.array([0.0, 0.0, 1.0])
+    theta = np.arctan2(np.cross(a, z) @ d, a @ z)  # the turn about d taking it to z
+    order = np.argsort(s)
+    s, theta = s[order], theta[order]
+    knots = np.array([_smooth(s, theta, x) for x in s])
+    if np.degrees(np.abs(knots)).max() > MAX_TWIST_DEG:
+        logger.warning(
+            "twist: %.1f degrees about the row from the angle values; not applied",
+            np.degrees(np.abs(knots)).max(),
+        )
+        return None
+    return Twist(origin, d, s, knots)
+
+
+def _smooth(s: np.ndarray, y: np.ndarray, at: float) -> float:
+    """Gaussian-weighted local line through (s, y) at ``at``, robust to a few wrong angle values."""
+    w = np.exp(-0.5 * ((s - at) / SMOOTH_M) ** 2)
+    A = np.column_stack([np.ones_like(s), s - at])
+    keep = np.ones(len(s), bool)
+    coef = np.zeros(2)
+    for _ in range(3):
+        sw = np.sqrt(w * keep)
+        coef, *_ = np.linalg.lstsq(A * sw[:, None], y * sw, rcond=None)
+        r = y - A @ coef
+        mad = 1.4826 * np.median(np.abs(r[keep])) + math.radians(0.02)
+        keep = np.abs(r) < 3.0 * mad
+    return float(coef[0])
+
+
+def detwist(rec: Any, twist: Twist) -> None:
+    """Turn each camera and each sparse point of ``rec`` (in place) by the twist at its place."""
+    import pycolmap
+
+    for i in rec.reg_image_ids():
+        im = rec.image(i)
+        C = np.asarray(im.projection_center(), float)
+        R, p = twist.rotations(C[None])
+        Rw = np.asarray(im.cam_from_world().rotation.matrix(), float) @ R[0].T  # world' -> cam
+        C2 = R[0] @ (C - p[0]) + p[0]
+        pose = pycolmap.Rigid3d(pycolmap.Rotation3d(Rw), -Rw @ C2)
+        rec.frame(im.frame_id).set_cam_from_world(im.camera_id, pose)
+    ids = list(rec.points3D.keys())
+    if ids:
+        X = np.array([rec.points3D[k].xyz for k in ids])
+        X2 = twist.apply(X)
+        for k, x in zip(ids, X2, strict=True):
+            rec.points3D[k].xyz = x
