@@ -10,13 +10,13 @@ Each image's ``Camera:Pitch``/``Camera:Roll`` (the Sequoia's IMU) gives the true
 taken to the model by the image's pose, its angle about the row's direction from the model's z is the
 twist there. Those angles, smoothed along the row over ``SMOOTH_M`` (the IMU's own noise, the tractor's
 sway), turn each camera, and each sparse point, about the camera track by the twist at its place along
-the row. Neighbouring images keep their relative poses within a few thousandths of a degree.
+the row (the track smoothed the same way): the cameras stay where the positions put them, the stocks beside
+them are turned back. Neighbouring images keep their relative poses within a few thousandths of a degree.
 """
 
 from __future__ import annotations
 
 import logging
-import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -32,10 +32,11 @@ MAX_TWIST_DEG = 10.0  # a twist beyond this is a wrong angle tag or a wrong mode
 
 @dataclass
 class Twist:
-    origin: np.ndarray  # a point of the track line (local frame)
+    origin: np.ndarray  # where s = 0 (local frame)
     direction: np.ndarray  # horizontal unit vector along the row
     knots_s: np.ndarray  # metres along the row
     knots_rad: np.ndarray  # the turn about ``direction`` that takes the model's up to the true one there
+    knots_pivot: np.ndarray  # (K, 3) the camera track there (smoothed): the turn's axis passes through it
 
     def angle(self, s: np.ndarray) -> np.ndarray:
         return np.interp(s, self.knots_s, self.knots_rad)
@@ -51,8 +52,7 @@ class Twist:
             + np.sin(th)[:, None, None] * K[None]
             + (1.0 - np.cos(th))[:, None, None] * (K @ K)[None]
         )
-        pivots = self.origin + np.outer(s, self.direction)
-        pivots[:, 2] = self.origin[2]
+        pivots = np.column_stack([np.interp(s, self.knots_s, self.knots_pivot[:, j]) for j in range(3)])
         return R, pivots
 
     def apply(self, X: np.ndarray) -> np.ndarray:
@@ -95,15 +95,16 @@ def imu_twist(rec: Any, images_dir: Path, direction: np.ndarray | None = None) -
     z = np.array([0.0, 0.0, 1.0])
     theta = np.arctan2(np.cross(a, z) @ d, a @ z)  # the turn about d taking it to z
     order = np.argsort(s)
-    s, theta = s[order], theta[order]
+    s, theta, C = s[order], theta[order], C[order]
     knots = np.array([_smooth(s, theta, x) for x in s])
+    track = np.array([[_smooth(s, C[:, j], x) for j in range(3)] for x in s])
     if np.degrees(np.abs(knots)).max() > MAX_TWIST_DEG:
         logger.warning(
             "twist: %.1f degrees about the row from the angle values; not applied",
             np.degrees(np.abs(knots)).max(),
         )
         return None
-    return Twist(origin, d, s, knots)
+    return Twist(origin, d, s, knots, track)
 
 
 def _smooth(s: np.ndarray, y: np.ndarray, at: float) -> float:
@@ -116,7 +117,7 @@ def _smooth(s: np.ndarray, y: np.ndarray, at: float) -> float:
         sw = np.sqrt(w * keep)
         coef, *_ = np.linalg.lstsq(A * sw[:, None], y * sw, rcond=None)
         r = y - A @ coef
-        mad = 1.4826 * np.median(np.abs(r[keep])) + math.radians(0.02)
+        mad = 1.4826 * np.median(np.abs(r[keep])) + 1e-4
         keep = np.abs(r) < 3.0 * mad
     return float(coef[0])
 
