@@ -11,7 +11,8 @@ taken to the model by the image's pose, its angle about the row's direction from
 twist there. Those angles, smoothed along the row over ``SMOOTH_M`` (the IMU's own noise, the tractor's
 sway), turn each camera, and each sparse point, about the camera track by the twist at its place along
 the row (the track smoothed the same way): the cameras stay where the positions put them, the stocks beside
-them are turned back. Neighbouring images keep their relative poses within a few thousandths of a degree.
+them are turned back. Neighbouring images' relative attitudes change by the twist's rate, hundredths of a
+degree per step.
 """
 
 from __future__ import annotations
