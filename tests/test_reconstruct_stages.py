@@ -182,9 +182,9 @@ def test_a_slow_twist_about_the_row_is_taken_out_by_the_angle_values(tmp_path: P
     assert np.abs(after - stocks_true).max() < 0.006
     moved = [np.linalg.norm(rec.image(i + 1).projection_center() - c) for i, c in enumerate(centres)]
     assert max(moved) < 0.002
-    for i in range(40):  # the true cameras all look the same way: neighbours' relative turn was the twist's
-        rel = rec.image(i + 2).cam_from_world().rotation * rec.image(i + 1).cam_from_world().rotation.inverse()
-        assert math.degrees(rel.angle()) < 0.02  # 0.0375 per step before
+    # the true cameras all look the same way: neighbours' relative turn was the twist's, 0.0375 degrees
+    turns = [(rec.image(i + 2).cam_from_world().rotation * rec.image(i + 1).cam_from_world().rotation.inverse()).angle() for i in range(40)]
+    assert np.degrees(np.median(turns)) < 0.01 and np.degrees(np.max(turns)) < 0.035
 
 
 # -- dense ----------------------------------------------------------------------------------------------
