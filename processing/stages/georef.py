@@ -25,6 +25,8 @@ the row axis undetermined (tilt errors up to 175 degrees measured). So:
    camera centres here, the dense points in the dense stage (the model keeps its own consistent poses).
    Where they are RTK-tight (``PRIOR_WARP_MAX_SIGMA_M``), the positions themselves set that spacing
    (:func:`prior_warp`; ``fit.prior_warp``): the bundle adjustment left a model drifting +-4 cm along them.
+5. *Twist* (``processing.twist``, setting ``untwist``): where the images have angle values, the model's slow
+   turn about the row, which the levelling's one roll leaves, is taken out image by image (``fit.twist``).
 
 A row the mapper split into several models (``sfm/models/<k>``) is joined first (:func:`level_models`):
 each model levelled on its own and placed by the GNSS step to its nearest image already placed; each
