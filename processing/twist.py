@@ -26,7 +26,7 @@ import numpy as np
 
 logger = logging.getLogger(__name__)
 
-SMOOTH_M = 4.0  # Gaussian sigma along the row of the twist's smoothing
+SMOOTH_M = 8.0  # Gaussian sigma along the row of the twist's smoothing (IMU noise against the drift's scale)
 MIN_IMAGES = 6
 MAX_TWIST_DEG = 10.0  # a twist beyond this is a wrong angle tag or a wrong model: not applied
 
