@@ -97,8 +97,9 @@ def imu_twist(rec: Any, images_dir: Path, direction: np.ndarray | None = None) -
     theta = np.arctan2(np.cross(a, z) @ d, a @ z)  # the turn about d taking it to z
     order = np.argsort(s)
     s, theta, C = s[order], theta[order], C[order]
-    knots = np.array([_smooth(s, theta, x) for x in s])
-    track = np.array([[_smooth(s, C[:, j], x) for j in range(3)] for x in s])
+    fits = [_smooth(s, theta, x) for x in s]
+    knots = _shrunk(theta, np.array([f[0] for f in fits]), np.array([f[1] for f in fits]))
+    track = np.array([[_smooth(s, C[:, j], x)[0] for j in range(3)] for x in s])
     if np.degrees(np.abs(knots)).max() > MAX_TWIST_DEG:
         logger.warning(
             "twist: %.1f degrees about the row from the angle values; not applied",
@@ -108,19 +109,34 @@ def imu_twist(rec: Any, images_dir: Path, direction: np.ndarray | None = None) -
     return Twist(origin, d, s, knots, track)
 
 
-def _smooth(s: np.ndarray, y: np.ndarray, at: float) -> float:
-    """Gaussian-weighted local line through (s, y) at ``at``, robust to a few wrong angle values."""
+def _smooth(s: np.ndarray, y: np.ndarray, at: float) -> tuple[float, float]:
+    """Gaussian-weighted local line through (s, y) at ``at``, robust to a few wrong angle values; and the
+    sum of its squared weights (its variance is that times the values' own)."""
     w = np.exp(-0.5 * ((s - at) / SMOOTH_M) ** 2)
     A = np.column_stack([np.ones_like(s), s - at])
     keep = np.ones(len(s), bool)
-    coef = np.zeros(2)
+    coef, ell = np.zeros(2), np.zeros(len(s))
     for _ in range(3):
         sw = np.sqrt(w * keep)
-        coef, *_ = np.linalg.lstsq(A * sw[:, None], y * sw, rcond=None)
+        pinv = np.linalg.pinv(A * sw[:, None])
+        ell = pinv[0] * sw  # the estimate is ell @ y
+        coef = pinv @ (y * sw)
         r = y - A @ coef
         mad = 1.4826 * np.median(np.abs(r[keep])) + 1e-4
         keep = np.abs(r) < 3.0 * mad
-    return float(coef[0])
+    return float(coef[0]), float(ell @ ell)
+
+
+def _shrunk(theta: np.ndarray, smooth: np.ndarray, ell2: np.ndarray) -> np.ndarray:
+    """The smoothed twist's departures from its row mean, each shrunk by how much of it the angle values'
+    noise could make (``d * S / (S + se^2)``, S the departures' variance beyond the noise): on a short row
+    the noise of 30 angle values is as large as the twist (0.1 degree), on a long one the twist wins."""
+    noise = (1.4826 * np.median(np.abs(theta - smooth))) ** 2
+    se2 = noise * ell2
+    mean = float(np.mean(smooth))
+    dev = smooth - mean
+    signal = max(0.0, float(np.mean(dev**2) - np.mean(se2)))
+    return mean + dev * signal / (signal + se2 + 1e-12)
 
 
 def detwist(rec: Any, twist: Twist) -> None:
