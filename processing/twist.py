@@ -28,6 +28,10 @@ logger = logging.getLogger(__name__)
 
 SMOOTH_M = 8.0  # Gaussian sigma along the row of the twist's smoothing (IMU noise against the drift's scale)
 MIN_IMAGES = 6
+# a shorter track's twist is below what its angle values resolve: the trend of N values 0.3 degrees apiece
+# over L metres at 0.5 m steps is known to 0.3 sqrt(6 / L) degrees end to end (0.23 at 10 m, 0.13 at 30 m),
+# the twist that SfM leaves was 0.1-0.2 degrees over the demo's 15 m passes and 1.3 over the bench's 30 m
+MIN_SPAN_M = 20.0
 MAX_TWIST_DEG = 10.0  # a twist beyond this is a wrong angle tag or a wrong model: not applied
 
 
@@ -72,15 +76,18 @@ class Twist:
         }
 
 
-def imu_twist(rec: Any, images_dir: Path, direction: np.ndarray | None = None) -> Twist | None:
-    """The twist of a levelled, georeferenced model (z up) from its images' angle values; None without
-    enough of them or where it exceeds ``MAX_TWIST_DEG``."""
+def imu_twist(rec: Any, images_dir: Path, names: set[str] | None = None) -> Twist | None:
+    """The twist of a levelled, georeferenced model (z up) from its images' angle values (of ``names``
+    only: one model of a split row, each levelled on its own); None without enough of them, on a track
+    shorter than ``MIN_SPAN_M`` or where it exceeds ``MAX_TWIST_DEG``."""
     from processing.camera_angles import up_in_camera
     from processing.odometry import track_direction
 
     centres, ups = [], []
     for i in sorted(rec.reg_image_ids()):
         im = rec.image(i)
+        if names is not None and im.name not in names:
+            continue
         u_cam = up_in_camera(Path(images_dir) / im.name)
         if u_cam is None:
             continue
@@ -89,9 +96,11 @@ def imu_twist(rec: Any, images_dir: Path, direction: np.ndarray | None = None) -
     if len(ups) < MIN_IMAGES:
         return None
     C, U = np.array(centres), np.array(ups)
-    d = track_direction(C) if direction is None else np.asarray(direction, float)
+    d = track_direction(C)
     origin = C.mean(axis=0)
     s = (C - origin) @ d
+    if s.max() - s.min() < MIN_SPAN_M:
+        return None
     a = U - np.outer(U @ d, d)  # the true up across the row, in the model
     z = np.array([0.0, 0.0, 1.0])
     theta = np.arctan2(np.cross(a, z) @ d, a @ z)  # the turn about d taking it to z
@@ -139,19 +148,24 @@ def _shrunk(theta: np.ndarray, smooth: np.ndarray, ell2: np.ndarray) -> np.ndarr
     return mean + dev * signal / (signal + se2 + 1e-12)
 
 
-def detwist(rec: Any, twist: Twist) -> None:
-    """Turn each camera and each sparse point of ``rec`` (in place) by the twist at its place."""
+def detwist(rec: Any, twist: Twist, names: set[str] | None = None) -> None:
+    """Turn each camera (of ``names``) and each sparse point (seen by them) of ``rec`` in place by the
+    twist at its place."""
     import pycolmap
 
+    turned = set()
     for i in rec.reg_image_ids():
         im = rec.image(i)
+        if names is not None and im.name not in names:
+            continue
+        turned.add(i)
         C = np.asarray(im.projection_center(), float)
         R, p = twist.rotations(C[None])
         Rw = np.asarray(im.cam_from_world().rotation.matrix(), float) @ R[0].T  # world' -> cam
         C2 = R[0] @ (C - p[0]) + p[0]
         pose = pycolmap.Rigid3d(pycolmap.Rotation3d(Rw), -Rw @ C2)
         rec.frame(im.frame_id).set_cam_from_world(im.camera_id, pose)
-    ids = list(rec.points3D.keys())
+    ids = [k for k, pt in rec.points3D.items() if names is None or (pt.track.length() and pt.track.elements[0].image_id in turned)]
     if ids:
         X = np.array([rec.points3D[k].xyz for k in ids])
         X2 = twist.apply(X)

@@ -560,12 +560,19 @@ def run(ctx: StageContext) -> Path:
         fit_info = {"observations": {"camera": len(obs)}}
         georeferenced = False
     rec.transform(pycolmap.Sim3d(sim.scale, pycolmap.Rotation3d(sim.R), sim.t))
-    twist = None
+    model_of: dict[str, int] = {}
+    for k, part in enumerate(parts):  # which model of a split row each image is in (an image two posed: the first)
+        for i in part.reg_image_ids():
+            model_of.setdefault(part.image(i).name, k)
+    twists: dict[str, Twist] = {}  # image -> the twist taken out of its model
     if georeferenced and level_info["method"] == "imu" and getattr(ctx.settings, "untwist", True):
-        twist = imu_twist(rec, ctx.images())
-        if twist is not None:
-            detwist(rec, twist)
-            fit_info["twist"] = twist.summary()
+        for k in range(len(parts)):  # each model levelled on its own: a twist each
+            members = {n for n, m in model_of.items() if m == k and n in centres}
+            twist = imu_twist(rec, ctx.images(), members)
+            if twist is not None:
+                detwist(rec, twist, members if len(parts) > 1 else None)
+                twists.update(dict.fromkeys(members, twist))
+                fit_info.setdefault("twist", []).append(twist.summary())
     tmp = out / "model.part"
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
@@ -574,12 +581,8 @@ def run(ctx: StageContext) -> Path:
     tmp.rename(out / "model")
     names = summary.get("registered_names", []) + summary.get("unregistered_names", [])
     names += [n for n in centres if n not in names]
-    cams = [_camera_entry(n, centres, sim, warp, twist, frame if georeferenced else None, priors) for n in names]
-    if len(parts) > 1:  # which model of a split row each image is in (the dense stage pairs within one)
-        model_of: dict[str, int] = {}
-        for k, part in enumerate(parts):  # an image two models posed keeps the first's pose
-            for i in part.reg_image_ids():
-                model_of.setdefault(part.image(i).name, k)
+    cams = [_camera_entry(n, centres, sim, warp, twists.get(n), frame if georeferenced else None, priors) for n in names]
+    if len(parts) > 1:  # the dense stage pairs images within one model
         for c in cams:
             if c["name"] in model_of:
                 c["model"] = model_of[c["name"]]
