@@ -26,7 +26,8 @@ the row axis undetermined (tilt errors up to 175 degrees measured). So:
    Where they are RTK-tight (``PRIOR_WARP_MAX_SIGMA_M``), the positions themselves set that spacing
    (:func:`prior_warp`; ``fit.prior_warp``): the bundle adjustment left a model drifting +-4 cm along them.
 5. *Twist* (``processing.twist``, setting ``untwist``): where the images have angle values, the model's slow
-   turn about the row, which the levelling's one roll leaves, is taken out image by image (``fit.twist``).
+   turn about the row, which the levelling's one roll leaves, is taken out image by image (``fit.twist``,
+   one per model of a split row; none on a track under 20 m, whose twist the values do not resolve).
 
 A row the mapper split into several models (``sfm/models/<k>``) is joined first (:func:`level_models`):
 each model levelled on its own and placed by the GNSS step to its nearest image already placed; each
