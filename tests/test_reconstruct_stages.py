@@ -209,6 +209,26 @@ def test_triangulation_and_epipolar_geometry() -> None:
     np.testing.assert_allclose(a.backproject(xa, a.project(X)[1]), X, atol=1e-9)
 
 
+def test_rolling_shutter_jacobian_is_the_projections_derivative() -> None:
+    """The row-pose adjustment's analytic derivatives against central differences of the projection."""
+    from processing import rolling_shutter as rs
+
+    rng = np.random.default_rng(0)
+    R, C = _rot("xyz", [6.0, -11.0, 17.0]), np.array([0.2, -0.1, 0.05])
+    K = np.array([[700.0, 0.3, 400], [0, 690, 300], [0, 0, 1]])
+    v = np.array([1.4, 0.1, 0.0])
+    X = rng.normal(0, 0.5, (50, 3)) + R.T @ np.array([0, 0, 1.6]) + C
+    dt = rng.uniform(-0.02, 0.02, 50)
+    W, knots = rs._hat(dt, 0.0475), rng.normal(0, 0.01, (rs.KNOTS, 3))
+
+    def pixels(p: np.ndarray) -> np.ndarray:
+        return rs._project_rows(R, C + p[-3:], K, v, W @ p[:-3].reshape(rs.KNOTS, 3), X, dt).ravel()
+
+    p0, eps = np.r_[knots.ravel(), np.zeros(3)], 1e-7
+    numeric = np.column_stack([(pixels(p0 + eps * e) - pixels(p0 - eps * e)) / (2 * eps) for e in np.eye(len(p0))])
+    np.testing.assert_allclose(rs._jacobian_rows(R, C, K, v, W, knots, X, dt), numeric, atol=1e-4 * np.abs(numeric).max())
+
+
 def test_rolling_shutter_correction_removes_the_row_time_bias() -> None:
     """Two views 0.5 m apart moving at 1.5 m/s along x; each pixel seen by its row's camera (row v read at
     (v / (H - 1) - 0.5) * 47.5 ms): triangulated from the images' poses the points slide along the track by
