@@ -31,8 +31,9 @@ class ProcessingSettings(BaseModel):
     )
     level: str = Field("auto", pattern="^(auto|imu|ground|mount)$",
                        description="Levelling before the GNSS fit: auto (camera angles, else ground plane), imu, ground, mount.")
-    untwist: bool = Field(True, description="Take the model's slow turn about the row out by the camera's angle values "
-                          "(processing.twist), where the images have them; false: the levelling's one roll for the whole row.")
+    untwist: bool = Field(False, description="Take the model's slow turn about the row out by the camera's angle values "
+                          "(processing.twist) on tracks of 20 m and more: better on the long bench rows of seed 7, worse on "
+                          "seed 0's 30 m row, so off until that is understood; false: the levelling's one roll for the row.")
     threads: int = Field(2, ge=1, description="CPU threads the SfM and dense stages use.")
     max_attempts: int = Field(3, ge=1, description="Attempts of a failing job before it is marked failed.")
     poll_s: float = Field(2.0, gt=0, description="How often an idle worker looks for queued jobs.")

@@ -13,6 +13,12 @@ sway), turn each camera, and each sparse point, about the camera track by the tw
 the row (the track smoothed the same way): the cameras stay where the positions put them, the stocks beside
 them are turned back. Neighbouring images' relative attitudes change by the twist's rate, hundredths of a
 degree per step.
+
+Off by default (``processing.untwist``). Position median / p95 of the reference map, detected masks, off ->
+on: seed 7's rows 30 m 2.46 / 5.05 -> 1.90 / 4.99 cm (this version), 60 m 2.79 / 5.69 -> 2.28 / 5.10, 100 m
+2.70 / 5.12 -> 2.21 / 4.63 (both with the row mean applied too); but seed 0's 30 m row, truth masks, 1.44 /
+2.09 -> 1.58 / 2.13 cm. There the cameras' attitudes came closer to the truth while the stocks moved off: what the
+angle values and the model disagree on is not all a turn of the model.
 """
 
 from __future__ import annotations
@@ -138,14 +144,15 @@ def _smooth(s: np.ndarray, y: np.ndarray, at: float) -> tuple[float, float]:
 
 def _shrunk(theta: np.ndarray, smooth: np.ndarray, ell2: np.ndarray) -> np.ndarray:
     """The smoothed twist's departures from its row mean, each shrunk by how much of it the angle values'
-    noise could make (``d * S / (S + se^2)``, S the departures' variance beyond the noise): on a short row
-    the noise of 30 angle values is as large as the twist (0.1 degree), on a long one the twist wins."""
+    noise could make (``d * S / (S + se^2)``, S the departures' variance beyond the noise). The mean itself
+    is left to the levelling and the positions' fit: a principal point a pixel off turns every camera against
+    its points about the image's x axis, which is the row's, and undoing that turn would move the stocks
+    (the 30 m bench row of seed 0: stocks 0.45 cm low)."""
     noise = (1.4826 * np.median(np.abs(theta - smooth))) ** 2
     se2 = noise * ell2
-    mean = float(np.mean(smooth))
-    dev = smooth - mean
+    dev = smooth - float(np.mean(smooth))
     signal = max(0.0, float(np.mean(dev**2) - np.mean(se2)))
-    return mean + dev * signal / (signal + se2 + 1e-12)
+    return dev * signal / (signal + se2 + 1e-12)
 
 
 def detwist(rec: Any, twist: Twist, names: set[str] | None = None) -> None:

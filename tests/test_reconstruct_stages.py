@@ -151,8 +151,8 @@ def test_levelling_by_camera_angles_and_by_ground(tmp_path: Path) -> None:
 
 
 def test_a_slow_twist_about_the_row_is_taken_out_by_the_angle_values(tmp_path: Path) -> None:
-    """A 25 m strip whose model turns about the track from 0 to 1.5 degrees (what SfM leaves on a row):
-    stocks 1.5 m away are 4 cm too high at its end; the angle values (0.3 degrees of noise each) take the
+    """A 25 m strip whose levelled model turns about the track from -0.75 to +0.75 degrees (what SfM leaves on a row):
+    stocks 1.5 m away are 2 cm off at its ends; the angle values (0.3 degrees of noise each) take the
     twist out to a few millimetres, the cameras stay put and neighbours' relative turn comes back to none."""
     from processing import twist as tw
 
@@ -164,20 +164,20 @@ def test_a_slow_twist_about_the_row_is_taken_out_by_the_angle_values(tmp_path: P
     stocks_true = np.array([[xs, 1.5, z] for xs in np.arange(0.5, 25.0, 1.1) for z in (0.2, 0.5, 0.8)])
 
     def turned(X: np.ndarray) -> np.ndarray:  # the model: the world turned about the track (y = 0, z = 1.1)
-        phi = np.radians(1.5) * X[:, 0] / 25.0
+        phi = np.radians(1.5) * (X[:, 0] / 25.0 - 0.5)
         y, z = X[:, 1], X[:, 2] - 1.1
         return np.column_stack([X[:, 0], np.cos(phi) * y - np.sin(phi) * z, np.sin(phi) * y + np.cos(phi) * z + 1.1])
 
-    poses = [(R_w2c @ _rot("x", 1.5 * c[0] / 25.0).T, c) for c in centres]
+    poses = [(R_w2c @ _rot("x", 1.5 * (c[0] / 25.0 - 0.5)).T, c) for c in centres]
     rec = _reconstruction(poses, turned(stocks_true))
     for i in range(len(poses)):
         _xmp_image(tmp_path / f"img_{i}.jpg", -15.0 + rng.normal(0, 0.3), rng.normal(0, 0.3))
     before = np.array([rec.points3D[k].xyz for k in sorted(rec.points3D)])
-    assert np.abs(before - stocks_true).max() > 0.035
+    assert np.abs(before - stocks_true).max() > 0.017
     assert tw.imu_twist(rec, tmp_path, {f"img_{i}.jpg" for i in range(30)}) is None  # 15 m: below what the values resolve
     twist = tw.imu_twist(rec, tmp_path)
     assert twist is not None
-    np.testing.assert_allclose(np.degrees(twist.knots_rad), -1.5 * twist.knots_pivot[:, 0] / 25.0, atol=0.15)
+    np.testing.assert_allclose(np.degrees(twist.knots_rad), -1.5 * (twist.knots_pivot[:, 0] / 25.0 - 0.5), atol=0.15)
     tw.detwist(rec, twist)
     after = np.array([rec.points3D[k].xyz for k in sorted(rec.points3D)])
     assert np.abs(after - stocks_true).max() < 0.006

@@ -25,9 +25,9 @@ the row axis undetermined (tilt errors up to 175 degrees measured). So:
    camera centres here, the dense points in the dense stage (the model keeps its own consistent poses).
    Where they are RTK-tight (``PRIOR_WARP_MAX_SIGMA_M``), the positions themselves set that spacing
    (:func:`prior_warp`; ``fit.prior_warp``): the bundle adjustment left a model drifting +-4 cm along them.
-5. *Twist* (``processing.twist``, setting ``untwist``): where the images have angle values, the model's slow
-   turn about the row, which the levelling's one roll leaves, is taken out image by image (``fit.twist``,
-   one per model of a split row; none on a track under 20 m, whose twist the values do not resolve).
+5. *Twist* (``processing.twist``, setting ``untwist``, off by default): where the images have angle values,
+   the model's slow turn about the row, which the levelling's one roll leaves, is taken out image by image
+   (``fit.twist``, one per model of a split row; none on a track under 20 m, whose twist they do not resolve).
 
 A row the mapper split into several models (``sfm/models/<k>``) is joined first (:func:`level_models`):
 each model levelled on its own and placed by the GNSS step to its nearest image already placed; each
@@ -566,7 +566,7 @@ def run(ctx: StageContext) -> Path:
         for i in part.reg_image_ids():
             model_of.setdefault(part.image(i).name, k)
     twists: dict[str, Twist] = {}  # image -> the twist taken out of its model
-    if georeferenced and level_info["method"] == "imu" and getattr(ctx.settings, "untwist", True):
+    if georeferenced and level_info["method"] == "imu" and getattr(ctx.settings, "untwist", False):
         for k in range(len(parts)):  # each model levelled on its own: a twist each
             members = {n for n, m in model_of.items() if m == k and n in centres}
             twist = imu_twist(rec, ctx.images(), members)
