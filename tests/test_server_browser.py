@@ -11,6 +11,7 @@ import shutil
 import sqlite3
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -134,6 +135,19 @@ def test_driver_page_start_count_stop(
     assert state == "closed" and captures == daemon.captures >= 3
 
 
+
+def _texts(driver: Any, css: str) -> list[str] | None:
+    """The texts of the elements ``css`` selects, or None (wait again) when the page redrew them meanwhile
+    (the jobs table is redrawn as its jobs progress)."""
+    from selenium.common.exceptions import StaleElementReferenceException
+    from selenium.webdriver.common.by import By
+
+    try:
+        return [e.text for e in driver.find_elements(By.CSS_SELECTOR, css)]
+    except StaleElementReferenceException:
+        return None
+
+
 def test_office_page_rows_jobs_map_history(browser, env: Env, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
     from selenium.webdriver.common.by import By
     from selenium.webdriver.support.ui import Select, WebDriverWait
@@ -149,7 +163,7 @@ def test_office_page_rows_jobs_map_history(browser, env: Env, tmp_path: Path) ->
         enter_token(driver, wait, SECRETS["office"])
         wait.until(lambda d: len(d.find_elements(By.CSS_SELECTOR, "#row-list li")) == 2)
         wait.until(lambda d: len(d.find_elements(By.CSS_SELECTOR, "#acq-body tr")) == 2)
-        rows = [r.text for r in driver.find_elements(By.CSS_SELECTOR, "#acq-body tr")]
+        rows = wait.until(lambda d: _texts(d, "#acq-body tr"))
         assert "running · register · 69%" in rows[0] and "★" in rows[1] and "done · publish · 100%" in rows[1]
         assert "report" in rows[1] and "report" not in rows[0]  # only a processed acquisition has one
         wait.until(lambda d: "12 stocks" in d.find_element(By.ID, "map-info").text)
@@ -157,7 +171,7 @@ def test_office_page_rows_jobs_map_history(browser, env: Env, tmp_path: Path) ->
         driver.find_element(By.CSS_SELECTOR, f'#block-map circle[data-stock-id="{first}"]').click()
         wait.until(lambda d: len(d.find_elements(By.CSS_SELECTOR, "#history-body tr")) == 2)
         assert "#0" in driver.find_element(By.ID, "stock-title").text
-        history = [r.text for r in driver.find_elements(By.CSS_SELECTOR, "#history-body tr")]
+        history = wait.until(lambda d: _texts(d, "#history-body tr"))
         assert "reference" in history[0] and "0.620" in history[0] and "target" in history[1]
         assert "7.0 cm" in history[0] and "7.3 cm" in history[1]  # the trunk diameter on each date
         assert driver.find_element(By.ID, "diameter-figure").is_displayed()
