@@ -56,7 +56,7 @@ from processing.context import MissingInput, StageContext, StageError
 from processing.geo import GcpFile, LocalFrame, read_gcp, read_geo, transform, working_crs
 from processing.odometry import AlongTrackWarp, along_track_warp, track_direction
 from processing.stages.sfm import Prior, join_models, priors_from_geo, read_frame, read_models, resolve_geo
-from processing.twist import Twist, detwist, imu_twist
+from processing.twist import detwist, imu_twist
 
 logger = logging.getLogger(__name__)
 
@@ -565,14 +565,12 @@ def run(ctx: StageContext) -> Path:
     for k, part in enumerate(parts):  # which model of a split row each image is in (an image two posed: the first)
         for i in part.reg_image_ids():
             model_of.setdefault(part.image(i).name, k)
-    twists: dict[str, Twist] = {}  # image -> the twist taken out of its model
     if georeferenced and level_info["method"] == "imu" and getattr(ctx.settings, "untwist", False):
         for k in range(len(parts)):  # each model levelled on its own: a twist each
             members = {n for n, m in model_of.items() if m == k and n in centres}
             twist = imu_twist(rec, ctx.images(), members)
             if twist is not None:
                 detwist(rec, twist, members if len(parts) > 1 else None)
-                twists.update(dict.fromkeys(members, twist))
                 fit_info.setdefault("twist", []).append(twist.summary())
     tmp = out / "model.part"
     shutil.rmtree(tmp, ignore_errors=True)
@@ -582,7 +580,8 @@ def run(ctx: StageContext) -> Path:
     tmp.rename(out / "model")
     names = summary.get("registered_names", []) + summary.get("unregistered_names", [])
     names += [n for n in centres if n not in names]
-    cams = [_camera_entry(n, centres, sim, warp, twists.get(n), frame if georeferenced else None, priors) for n in names]
+    local = camera_centres(rec)  # levelled, fitted and untwisted: the model as written
+    cams = [_camera_entry(n, local, warp, frame if georeferenced else None, priors) for n in names]
     if len(parts) > 1:  # the dense stage pairs images within one model
         for c in cams:
             if c["name"] in model_of:
@@ -607,13 +606,13 @@ def run(ctx: StageContext) -> Path:
     return out
 
 
-def _camera_entry(name: str, centres: dict[str, np.ndarray], sim: Similarity, warp: AlongTrackWarp | None,
-                  twist: Twist | None, frame: LocalFrame | None, priors: dict[str, Prior]) -> dict[str, Any]:
-    """One image of cameras.json: its centre in the local frame (and the geo CRS when georeferenced)."""
+def _camera_entry(name: str, centres: dict[str, np.ndarray], warp: AlongTrackWarp | None,
+                  frame: LocalFrame | None, priors: dict[str, Prior]) -> dict[str, Any]:
+    """One image of cameras.json: its centre in the local frame (``centres``: the written model's; the
+    warp's spacing applied), and in the geo CRS when georeferenced."""
     entry: dict[str, Any] = {"name": name, "registered": name in centres}
     if name in centres:
-        local = sim.apply(centres[name])
-        local = twist.apply(local) if twist is not None else local
+        local = centres[name].reshape(1, 3)
         local = (warp.apply(local) if warp is not None else local)[0]
         entry["center_local"] = local.tolist()
         if frame is not None:
