@@ -55,14 +55,9 @@ class Twist:
     def rotations(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(N, 3, 3) rotations and (N, 3) pivots of points ``X`` (N, 3): X' = R (X - p) + p."""
         s = (X - self.origin) @ self.direction
-        th = self.angle(s)
-        k = self.direction
-        K = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
-        R = (
-            np.eye(3)[None]
-            + np.sin(th)[:, None, None] * K[None]
-            + (1.0 - np.cos(th))[:, None, None] * (K @ K)[None]
-        )
+        from scipy.spatial.transform import Rotation
+
+        R = Rotation.from_rotvec(np.outer(self.angle(s), self.direction)).as_matrix().reshape(-1, 3, 3)
         pivots = np.column_stack([np.interp(s, self.knots_s, self.knots_pivot[:, j]) for j in range(3)])
         return R, pivots
 
